@@ -22,6 +22,7 @@ class CliError(Exception):
 # Modules that provide subcommands, in the order ``imagine --help`` lists them.
 SUBCOMMAND_MODULES: tuple[str, ...] = (
     "planning.cli",  # eval-planning
+    "perception.cli",  # dataset
 )
 
 

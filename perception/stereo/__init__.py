@@ -1,0 +1,1 @@
+"""Stereo: SGBM and PSMNet disparity, disparity -> velodyne-frame points."""

@@ -1,0 +1,275 @@
+"""Semantic points -> bird's-eye-view class grid, and the inpaint mask (convex hull).
+
+The cell rule (``BevConfig``), the same for lidar points, stereo points and voxel centres:
+
+    A cell takes the train id of its **highest labelled point below the height ceiling**
+    ``z_max`` (velodyne frame, metres; the default 1.0 m is ~2.7 m above the ground at KITTI's
+    1.73 m lidar mount). Points with train id 0 (unlabelled, outlier, moving) are dropped;
+    points below ``z_min`` (under the ground: multipath, noise) or outside
+    ``[min_range, max_range]`` (3-D distance from the sensor; ego-car returns, far noise) are
+    outliers and dropped too. A cell with fewer than ``min_points`` surviving points stays
+    unknown (0).
+
+Why the highest point: a car, a wall or a bush standing on the road must win over the road
+points next to it in the same cell, and the top-most voxel is what the scene-completion ground
+truth shows from above. Why the ceiling: tree crowns, awnings and sign panels overhanging the
+road are not obstacles for a ground robot; below them the trunk, pole or road is what the
+planner needs. The voxel ground truth (``voxels_to_bev``) uses the same ceiling, so the
+network's input and target follow one rule. Ties in height (to 1 mm) go to the higher train id.
+
+Grid layout: ``GridSpec`` (``col = floor(x / res)``, ``row = floor((y_max - y) / res)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from perception.grid import DEFAULT_GRID, GridSpec
+from perception.io.calib import Calib
+from perception.io.voxels import VOXEL_ORIGIN, VOXEL_SHAPE, VOXEL_SIZE
+from perception.labels import NUM_TRAIN, raw_to_train
+
+__all__ = [
+    "GridSpec",
+    "DEFAULT_GRID",
+    "BevConfig",
+    "Bev",
+    "camera_fov_mask",
+    "points_to_bev",
+    "hull_mask",
+    "scan_to_bev",
+    "voxels_to_bev",
+]
+
+_Z_QUANTUM = 1e-3  # metres; heights are compared at this resolution
+_CLASS_BITS = 5  # train ids 0..19 fit in 5 bits of the packed (height, class) key
+
+
+@dataclass(frozen=True)
+class BevConfig:
+    """Parameters of the cell rule (module docstring). Heights in the velodyne frame, metres."""
+
+    z_max: float = 1.0
+    """Height ceiling: points at or above it are ignored (overhanging crowns, signs, roofs)."""
+    z_min: float = -2.0
+    """Points below it are outliers (the SSC volume's floor; ground is at about -1.73 m)."""
+    min_range: float = 2.5
+    """Points closer to the sensor (3-D distance) are dropped (ego car; the voxelizer's limit)."""
+    max_range: float = 70.0
+    """Points farther than this are dropped (the voxelizer's limit)."""
+    min_points: int = 1
+    """A cell needs at least this many surviving labelled points to be observed."""
+
+    def __post_init__(self) -> None:
+        if not self.z_max > self.z_min:
+            raise ValueError(f"BevConfig: z_max ({self.z_max}) must be above z_min ({self.z_min})")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError(
+                f"BevConfig: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}"
+            )
+        if self.min_points < 1:
+            raise ValueError(f"BevConfig.min_points must be >= 1, got {self.min_points}")
+
+
+@dataclass(frozen=True, eq=False)
+class Bev:
+    """A semantic BEV: ``classes`` (H, W) uint8 train ids (0 = unknown), ``mask`` (H, W) bool
+    (unknown cells inside the convex hull of the observed ones: to inpaint), and its grid."""
+
+    classes: np.ndarray
+    mask: np.ndarray
+    grid: GridSpec = field(default=DEFAULT_GRID)
+
+    def __post_init__(self) -> None:
+        if self.classes.shape != self.grid.shape or self.mask.shape != self.grid.shape:
+            raise ValueError(
+                f"Bev arrays {self.classes.shape}/{self.mask.shape} do not match grid {self.grid.shape}"
+            )
+
+    @property
+    def observed(self) -> np.ndarray:
+        """(H, W) bool: cells with a class."""
+        return self.classes > 0
+
+
+def _xyz(points: np.ndarray, name: str = "points") -> np.ndarray:
+    a = np.asarray(points)
+    if a.ndim != 2 or a.shape[1] not in (3, 4):
+        raise ValueError(f"{name} must be (N, 3) or (N, 4), got shape {a.shape}")
+    return a[:, :3]
+
+
+def camera_fov_mask(
+    xyz: np.ndarray,
+    calib: Calib,
+    image_size: tuple[int, int],
+    min_depth: float = 0.1,
+    cam: int = 2,
+) -> np.ndarray:
+    """(N,) bool: velodyne points (N, 3) whose projection ``P_cam . Tr . X`` lands inside the
+    image (``0 <= u < W``, ``0 <= v < H``, ``image_size = (W, H)``) with depth > ``min_depth`` m."""
+    xyz = _xyz(xyz, "xyz")
+    w, h = image_size
+    if w <= 0 or h <= 0:
+        raise ValueError(f"image_size must be positive (W, H), got {image_size}")
+    # One fused 3x4 matrix, applied with element-wise arithmetic rather than a BLAS matmul:
+    # a (N, 3) x (3, 3) product gains nothing from BLAS, whose threads stall on a busy machine.
+    m = calib.P(cam) @ calib.Tr4
+    x, y, z = (xyz[:, i].astype(np.float64) for i in range(3))
+    depth = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
+    ok = depth > min_depth
+    safe = np.where(ok, depth, 1.0)
+    u = (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]) / safe
+    v = (m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]) / safe
+    return ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+
+
+def _top_class(
+    xyz: np.ndarray, train: np.ndarray, grid: GridSpec, z_min: float, min_points: int
+) -> np.ndarray:
+    """Bin already-filtered labelled points: each cell takes the class of its highest point."""
+    rows, cols = grid.shape
+    out = np.zeros(rows * cols, dtype=np.uint8)
+    if len(xyz) == 0:
+        return out.reshape(rows, cols)
+    r, c = grid.xy_to_cell(xyz[:, 0], xyz[:, 1])
+    inside = grid.contains(r, c)
+    if not inside.all():
+        r, c, xyz, train = r[inside], c[inside], xyz[inside], train[inside]
+    flat = r * cols + c
+    # Pack (height, class) into one int64 so a single maximum.at finds the top point per cell.
+    zq = np.floor((xyz[:, 2].astype(np.float64) - z_min) / _Z_QUANTUM).astype(np.int64)
+    key = (np.maximum(zq, 0) << _CLASS_BITS) | train.astype(np.int64)
+    best = np.full(rows * cols, -1, dtype=np.int64)
+    np.maximum.at(best, flat, key)
+    hit = best >= 0
+    out[hit] = (best[hit] & ((1 << _CLASS_BITS) - 1)).astype(np.uint8)
+    if min_points > 1:
+        counts = np.bincount(flat, minlength=rows * cols)
+        out[counts < min_points] = 0
+    return out.reshape(rows, cols)
+
+
+def points_to_bev(
+    xyz: np.ndarray,
+    train: np.ndarray,
+    grid: GridSpec = DEFAULT_GRID,
+    config: BevConfig = BevConfig(),
+) -> np.ndarray:
+    """Labelled points (N, 3) metres velodyne frame + train ids (N,) -> (H, W) uint8 class grid.
+
+    Applies the cell rule of the module docstring (train 0 and outliers dropped, highest point
+    below ``config.z_max`` wins). Sensor-agnostic: lidar or stereo points alike.
+    """
+    xyz = _xyz(xyz, "xyz")
+    train = np.asarray(train)
+    if train.shape != (len(xyz),):
+        raise ValueError(f"train ids have shape {train.shape}, expected ({len(xyz)},)")
+    if train.size and int(train.max()) >= NUM_TRAIN:
+        raise ValueError(f"train ids must be < {NUM_TRAIN}, got {int(train.max())}")
+    x, y, z = (xyz[:, i].astype(np.float64, copy=False) for i in range(3))
+    rng2 = x * x + y * y + z * z
+    keep = (
+        (train > 0)
+        & (z >= config.z_min)
+        & (z < config.z_max)
+        & (rng2 >= config.min_range**2)
+        & (rng2 <= config.max_range**2)
+    )  # NaN coordinates fail every comparison and drop out here
+    return _top_class(xyz[keep], train[keep], grid, config.z_min, config.min_points)
+
+
+def hull_mask(classes: np.ndarray) -> np.ndarray:
+    """(H, W) bool: unknown cells (0) inside the convex hull of the observed cells (> 0).
+
+    Fewer than three observed cells give an empty mask (no area to inpaint).
+    """
+    classes = np.asarray(classes)
+    if classes.ndim != 2:
+        raise ValueError(f"hull_mask expects a 2-D class grid, got shape {classes.shape}")
+    observed = classes > 0
+    pts = cv2.findNonZero(observed.astype(np.uint8))
+    filled = np.zeros(classes.shape, dtype=np.uint8)
+    if pts is None or len(pts) < 3:
+        return np.zeros(classes.shape, dtype=bool)
+    hull = cv2.convexHull(pts)  # (x, y) = (col, row)
+    cv2.fillConvexPoly(filled, hull, 1)
+    return (filled > 0) & ~observed
+
+
+def scan_to_bev(
+    points: np.ndarray,
+    train_labels: np.ndarray,
+    calib: Calib,
+    image_size: tuple[int, int],
+    grid: GridSpec = DEFAULT_GRID,
+    config: BevConfig = BevConfig(),
+) -> Bev:
+    """One labelled scan -> ``Bev``: keep points in image_2's view, bin them, mask the hull.
+
+    ``points`` (N, 3|4) velodyne frame metres; ``train_labels`` (N,) train ids (already 0 for
+    unlabelled and moving points, e.g. from ``raw_to_train(..., drop_moving=True)``);
+    ``image_size`` = (W, H) of image_2.
+    """
+    xyz = _xyz(points)
+    train = np.asarray(train_labels)
+    if train.shape != (len(xyz),):
+        raise ValueError(f"train labels have shape {train.shape}, scan has {len(xyz)} points")
+    fov = camera_fov_mask(xyz, calib, image_size)
+    classes = points_to_bev(xyz[fov], train[fov], grid, config)
+    return Bev(classes=classes, mask=hull_mask(classes), grid=grid)
+
+
+def voxels_to_bev(
+    voxel_labels: np.ndarray,
+    grid: GridSpec = DEFAULT_GRID,
+    calib: Calib | None = None,
+    image_size: tuple[int, int] | None = None,
+    invalid: np.ndarray | None = None,
+    config: BevConfig = BevConfig(),
+) -> np.ndarray:
+    """SSC voxel labels (256, 256, 32) raw uint16 -> (H, W) uint8 ground-truth class grid.
+
+    Same rule as the scan: raw -> train (moving and unlabelled dropped), voxels whose slab
+    lies outside ``[config.z_min, config.z_max)`` ignored, each cell takes the top-most
+    labelled voxel. With ``calib`` and ``image_size`` only voxels whose centre is in image_2's
+    view count. ``invalid`` (bool, same shape) voxels are ignored (in well-formed data they
+    are empty anyway). On the default grid cell (row, col) = (255 - j, i); on other grids the
+    voxel centres are binned, the highest winning.
+    """
+    vox = np.asarray(voxel_labels)
+    if vox.shape != VOXEL_SHAPE:
+        raise ValueError(f"voxel labels must have shape {VOXEL_SHAPE}, got {vox.shape}")
+    if (calib is None) != (image_size is None):
+        raise ValueError("voxels_to_bev: give both calib and image_size, or neither")
+    z0 = VOXEL_ORIGIN[2]
+    k_all = np.arange(VOXEL_SHAPE[2])
+    slab_lo, slab_hi = z0 + k_all * VOXEL_SIZE, z0 + (k_all + 1) * VOXEL_SIZE
+    # A slab counts when it lies inside the window (1 mm slack for float rounding of bounds).
+    ks = np.flatnonzero((slab_lo >= config.z_min - 1e-3) & (slab_hi <= config.z_max + 1e-3))
+    if ks.size == 0:
+        return np.zeros(grid.shape, dtype=np.uint8)
+    k_lo, k_hi = int(ks[0]), int(ks[-1]) + 1
+    train = raw_to_train(vox[:, :, k_lo:k_hi], drop_moving=True)
+    if invalid is not None:
+        invalid = np.asarray(invalid, dtype=bool)
+        if invalid.shape != VOXEL_SHAPE:
+            raise ValueError(f"invalid mask must have shape {VOXEL_SHAPE}, got {invalid.shape}")
+        train[invalid[:, :, k_lo:k_hi]] = 0
+    i, j, kk = np.nonzero(train)
+    cls = train[i, j, kk]
+    centres = np.stack(
+        [
+            VOXEL_ORIGIN[0] + (i + 0.5) * VOXEL_SIZE,
+            VOXEL_ORIGIN[1] + (j + 0.5) * VOXEL_SIZE,
+            z0 + (kk + k_lo + 0.5) * VOXEL_SIZE,
+        ],
+        axis=1,
+    )
+    if calib is not None:
+        fov = camera_fov_mask(centres, calib, image_size)
+        centres, cls = centres[fov], cls[fov]
+    return _top_class(centres, cls, grid, config.z_min, 1)

@@ -1,0 +1,92 @@
+"""Configuration of the inpainting network (a frozen dataclass stored in checkpoints)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from perception.labels import NUM_TRAIN
+
+__all__ = ["InpaintConfig", "NUM_CLASSES", "IN_CHANNELS"]
+
+NUM_CLASSES = NUM_TRAIN - 1
+"""Predicted classes: train ids 1..19 (logit k is train id k + 1); 0 (unknown) is never predicted."""
+
+IN_CHANNELS = NUM_TRAIN + 2
+"""Input channels: one-hot of the 20 train ids (channel 0 = unknown), inpaint mask, outside hull."""
+
+
+@dataclass(frozen=True)
+class InpaintConfig:
+    """Sizes of the DeepFill v1 style network.
+
+    ``width`` is the paper's base width (cnum = 32); ``refine_width`` sizes both refinement
+    branches and their decoder (None: same as ``width``). The contextual attention matches
+    ``attn_patch`` x ``attn_patch`` patches at 1/``attn_rate`` of the feature resolution
+    (the feature maps are 1/4 of the input), with softmax scale ``attn_softmax_scale`` and the
+    paper's score fusion (``attn_fuse``, kernel ``attn_fuse_k``). A feature cell (4 x 4 input
+    cells) counts as hole for the attention when more than ``attn_hole_threshold`` of its input
+    cells are unobserved (in the mask or outside the hull): sparse lidar maps have almost no
+    fully observed 4 x 4 block, so the paper's "any hole pixel" rule would leave no sources.
+    """
+
+    width: int = 32
+    refine_width: int | None = None
+    dilations: tuple[int, ...] = (2, 4, 8, 16)
+    attention: bool = True
+    attn_rate: int = 2
+    attn_patch: int = 3
+    attn_softmax_scale: float = 10.0
+    attn_fuse: bool = True
+    attn_fuse_k: int = 3
+    attn_hole_threshold: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.width < 2 or self.width % 2:
+            raise ValueError(f"InpaintConfig.width must be an even number >= 2, got {self.width}")
+        if self.refine_width is not None and (self.refine_width < 2 or self.refine_width % 2):
+            raise ValueError(
+                f"InpaintConfig.refine_width must be None or an even number >= 2, "
+                f"got {self.refine_width}"
+            )
+        if self.attn_rate not in (1, 2, 4):
+            raise ValueError(f"InpaintConfig.attn_rate must be 1, 2 or 4, got {self.attn_rate}")
+        if self.attn_patch < 1 or self.attn_patch % 2 == 0:
+            raise ValueError(f"InpaintConfig.attn_patch must be odd, got {self.attn_patch}")
+        if self.attn_fuse_k < 1 or self.attn_fuse_k % 2 == 0:
+            raise ValueError(f"InpaintConfig.attn_fuse_k must be odd, got {self.attn_fuse_k}")
+        if not 0.0 <= self.attn_hole_threshold < 1.0:
+            raise ValueError(
+                f"InpaintConfig.attn_hole_threshold must be in [0, 1), got {self.attn_hole_threshold}"
+            )
+        if any(int(d) < 1 for d in self.dilations):
+            raise ValueError(f"InpaintConfig.dilations must be >= 1, got {self.dilations}")
+        object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
+
+    @property
+    def refine(self) -> int:
+        """Base width of the refinement network."""
+        return self.width if self.refine_width is None else self.refine_width
+
+    @property
+    def multiple(self) -> int:
+        """Grid sizes (rows and cols) must be divisible by this."""
+        return max(8, 4 * self.attn_rate)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types only (checkpoints load with ``weights_only=True``)."""
+        d = asdict(self)
+        d["dilations"] = list(self.dilations)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> InpaintConfig:
+        """Inverse of ``to_dict``; an unknown field is a ``ValueError`` naming it."""
+        known = {f.name for f in fields(cls)}
+        for key in d:
+            if key not in known:
+                raise ValueError(f"unknown InpaintConfig field {key!r}")
+        d = dict(d)
+        if "dilations" in d:
+            d["dilations"] = tuple(d["dilations"])
+        return cls(**d)

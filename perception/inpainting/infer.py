@@ -1,0 +1,179 @@
+"""The inference API the service and the evaluation use.
+
+    inp = Inpainter.load("weights/inpaint.pt")        # or Inpainter.default()
+    res = inp(classes, mask)                          # (H, W) uint8, (H, W) bool at 0.2 m
+    res.classes, res.obstacle_prob                    # (H, W) uint8, (H, W) float32
+
+The map is pooled to the network's working resolution (``pool_factor``, stored in the weights:
+2 for 0.2 m maps and a 0.4 m network; see ``resample``), completed there, and brought back by
+nearest upsampling. Every observed cell of the caller's map is returned unchanged, every
+inpaint-mask cell gets a class, cells outside the hull stay 0 (unknown).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from perception.inpainting.checkpoint import load_export
+from perception.inpainting.config import InpaintConfig
+from perception.inpainting.model import InpaintNet, OBSTACLE_CHANNELS
+from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
+from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
+
+__all__ = ["Inpainter", "InpaintResult", "DEFAULT_WEIGHTS"]
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "weights" / "inpaint.pt"
+"""``weights/inpaint.pt`` at the repository root."""
+
+
+@dataclass(frozen=True)
+class InpaintResult:
+    """A completed map at the caller's resolution.
+
+    classes: (H, W) uint8 train ids: observed cells as given, the mask filled, 0 outside the hull.
+    obstacle_prob: (H, W) float32 in [0, 1]: 1 / 0 on observed obstacle / free cells, the
+        network's obstacle probability in the mask, NaN outside the hull (unknown).
+    probs: (19, H, W) float32 class probabilities (channel k = train id k + 1; observed cells
+        one-hot, NaN outside the hull) when asked for, else None.
+    """
+
+    classes: np.ndarray
+    obstacle_prob: np.ndarray
+    probs: np.ndarray | None = None
+
+
+def _file_version(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:12]
+
+
+class Inpainter:
+    """A loaded inpainting network, callable on one (classes, mask) map at a time."""
+
+    def __init__(
+        self,
+        model: InpaintNet,
+        config: InpaintConfig,
+        meta: dict[str, Any] | None = None,
+        device: str = "cpu",
+        name: str | None = None,
+        version: str = "unversioned",
+    ) -> None:
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.config = config
+        self.meta = dict(meta or {})
+        self.name = name or str(self.meta.get("name", "deepfill-v1-semantic"))
+        self.version = version
+        self.pool_factor = int(self.meta.get("pool_factor", 2))
+
+    @classmethod
+    def load(
+        cls, path: str | Path, device: str = "cpu", threads: int | None = None
+    ) -> Inpainter:
+        """Load an export or training checkpoint (``torch.load(weights_only=True)``).
+
+        Errors name the file and the first missing, unexpected or mis-shaped key.
+        ``threads`` sets ``torch.set_num_threads`` (process-wide) when given.
+        """
+        path = Path(path)
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        model, config, meta = load_export(path, map_location="cpu")
+        assert isinstance(model, InpaintNet)
+        return cls(model, config, meta, device=device, version=_file_version(path))
+
+    @classmethod
+    def default(cls, device: str = "cpu", threads: int | None = None) -> Inpainter:
+        """Load the shipped ``weights/inpaint.pt``."""
+        if not DEFAULT_WEIGHTS.is_file():
+            raise FileNotFoundError(
+                f"{DEFAULT_WEIGHTS}: shipped inpainting weights not found (train with "
+                f"'imagine train' and copy RUN_DIR/inpaint.pt there)"
+            )
+        return cls.load(DEFAULT_WEIGHTS, device=device, threads=threads)
+
+    @torch.inference_mode()
+    def predict_working(
+        self, classes: np.ndarray, mask: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """At the working resolution: (h, w) uint8 + (h, w) bool (h, w divisible by
+        ``config.multiple``) -> (completed (h, w) uint8, probs (19, h, w) float32).
+
+        Observed cells keep their class and get one-hot probabilities.
+        """
+        c = torch.from_numpy(classes.astype(np.int64))[None].to(self.device)
+        m = torch.from_numpy(mask.astype(bool))[None].to(self.device)
+        probs = torch.softmax(self.model(c, m).refined.float(), dim=1)[0].cpu().numpy()
+        known = classes > 0
+        hole = mask & ~known
+        out = classes.astype(np.uint8).copy()
+        out[hole] = (probs[:, hole].argmax(0) + 1).astype(np.uint8)
+        onehot = np.zeros_like(probs)
+        kr, kc = np.nonzero(known)
+        onehot[classes[known].astype(np.intp) - 1, kr, kc] = 1.0
+        probs = np.where(known[None], onehot, probs)
+        return out, probs
+
+    def __call__(
+        self,
+        classes: np.ndarray,
+        mask: np.ndarray,
+        return_probs: bool = False,
+        pool_factor: int | None = None,
+    ) -> InpaintResult:
+        """Complete one map.
+
+        Args:
+            classes: (H, W) uint8 train ids (0 = unknown), at the resolution the weights were
+                trained for before pooling (0.2 m for the shipped weights).
+            mask: (H, W) bool, unknown cells to fill (inside the hull).
+            return_probs: also return (19, H, W) class probabilities.
+            pool_factor: override the stored pooling factor (1 = run at the given resolution).
+        """
+        classes = np.asarray(classes)
+        mask = np.asarray(mask)
+        if classes.ndim != 2:
+            raise ValueError(f"classes must be a 2-D (H, W) grid, got shape {classes.shape}")
+        if mask.shape != classes.shape:
+            raise ValueError(f"mask shape {mask.shape} != classes shape {classes.shape}")
+        if classes.dtype.kind not in "iu" or (classes.size and classes.max() >= NUM_TRAIN):
+            raise ValueError(f"classes must be integer train ids 0..{NUM_TRAIN - 1}")
+        if classes.size and classes.min() < 0:
+            raise ValueError("classes must be integer train ids >= 0")
+        classes = classes.astype(np.uint8)
+        mask = mask.astype(bool)
+        k = self.pool_factor if pool_factor is None else int(pool_factor)
+        if k < 1:
+            raise ValueError(f"pool factor must be >= 1, got {k}")
+        h, w = classes.shape
+        pc, pm = pad_to_multiple(classes, mask, k * self.config.multiple)
+        cc, cm = pool_map(pc, pm, k)
+        done_c, probs_c = self.predict_working(cc, cm)
+        done_f = upsample(done_c, k)[:h, :w]
+        probs_f = upsample(probs_c, k)[:, :h, :w]
+        known = classes > 0
+        hole = mask & ~known
+        outside = ~known & ~hole
+        out = np.where(known, classes, np.where(hole, done_f, 0)).astype(np.uint8)
+        obst = probs_f[OBSTACLE_CHANNELS.numpy()].sum(0).astype(np.float32)
+        obst = np.clip(obst, 0.0, 1.0)
+        obst[known] = OBSTACLE_TRAIN[classes[known]].astype(np.float32)
+        obst[outside] = np.nan
+        probs = None
+        if return_probs:
+            probs = probs_f.astype(np.float32, copy=True)
+            kr, kc = np.nonzero(known)
+            probs[:, known] = 0.0
+            probs[classes[known].astype(np.intp) - 1, kr, kc] = 1.0
+            probs[:, outside] = np.nan
+        return InpaintResult(classes=out, obstacle_prob=obst, probs=probs)

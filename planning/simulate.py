@@ -1,0 +1,359 @@
+"""The replanning simulator: a robot drives an A* path over the ground truth, senses as it goes,
+and replans whenever its path turns out blocked (the method's protocol, section 4 of the paper).
+
+Protocol, per trial:
+
+1. The robot holds a *belief* obstacle grid (the map under test: raw scan, inpainted, ground
+   truth) and stands on ``start``.
+2. Step 0 senses before the first plan: the robot observes its surroundings when it is switched
+   on, as the method's sensor does while driving (a replan triggered by what was visible from the
+   start cell would otherwise count against the map).
+3. It plans A* from its cell to ``goal`` on the belief and moves one cell per step along the path.
+4. Before every move it senses: every ``sense_every`` moves (default 2, the authors' choice) with
+   the full 360-degree sensor of range ``sensor_range`` cells; on the other moves it still sees its
+   8 neighbours. So the next path cell (always a neighbour) is known truthfully before it is
+   entered and the robot can never enter a ground-truth obstacle.
+5. Sensing writes the ground truth into the belief for every seen cell (seen obstacle -> occupied,
+   seen free -> free). A cell is seen if it lies within ``sensor_range`` (Euclidean, in cells) and a
+   ray from the robot's cell reaches it before (or at) the first ground-truth obstacle.
+6. If a cell of the remaining path is now occupied in the belief, the robot replans from its
+   current cell (one replan). If A* finds no path the trial ends ``no_path``; a trial still
+   driving after ``step_budget`` moves ends ``budget`` (a failure).
+
+Counting: ``moves`` is the number of one-cell moves driven. The method's "path steps" counted
+visited cells including the start, i.e. ``moves + 1`` (``TrialResult.visited``).
+
+Rays are traced once per radius (``sensor_rays``); a sense step walks them in a compiled loop.
+Rays are digital lines, so a diagonal chain of obstacle cells (touching only at corners) can be
+seen through, exactly as an 8-connected A* with corner cutting can pass through it.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numba
+import numpy as np
+
+from planning.astar import astar
+
+__all__ = [
+    "SimConfig",
+    "Outcome",
+    "TrialResult",
+    "simulate",
+    "sensor_rays",
+    "visible_mask",
+    "sense",
+    "default_step_budget",
+]
+
+Cell = tuple[int, int]
+
+
+def default_step_budget(shape: tuple[int, int]) -> int:
+    """Moves allowed before a trial counts as cycling: 20 x (rows + cols).
+
+    rows + cols bounds a monotone grid path corner to corner, so this is 10x the longest
+    straight-ish crossing; the method's worst means are ~2x the optimum, and 20 x the number of
+    cells (the issue's example) would let a cycling trial run for 500,000 moves on 175 x 145.
+    """
+    return 20 * (int(shape[0]) + int(shape[1]))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator settings. Distances in cells."""
+
+    sensor_range: float = 30.0  # 360-degree sensor radius, cells (the method: 30 pixels)
+    sense_every: int = 2  # full sense every N moves (authors' code: 2; a real robot: 1)
+    step_budget: int | None = None  # moves before "budget"; None = default_step_budget(shape)
+    corner_cutting: bool = True  # passed to A*: diagonal moves past an occupied corner allowed
+
+    def __post_init__(self) -> None:
+        if not (self.sensor_range >= 1.0 and math.isfinite(self.sensor_range)):
+            raise ValueError(f"sensor_range must be >= 1 cell, got {self.sensor_range}")
+        if int(self.sense_every) != self.sense_every or self.sense_every < 1:
+            raise ValueError(f"sense_every must be an integer >= 1, got {self.sense_every}")
+        if self.step_budget is not None and (
+            int(self.step_budget) != self.step_budget or self.step_budget < 1
+        ):
+            raise ValueError(f"step_budget must be an integer >= 1, got {self.step_budget}")
+
+    def budget_for(self, shape: tuple[int, int]) -> int:
+        return int(self.step_budget) if self.step_budget is not None else default_step_budget(shape)
+
+
+class Outcome(StrEnum):
+    REACHED = "reached"
+    NO_PATH = "no_path"  # A* on the belief found no path (at the start or on a replan)
+    BUDGET = "budget"  # still driving after the step budget: counted as failed
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """One simulated drive. Cells are (row, col)."""
+
+    outcome: Outcome
+    moves: int  # one-cell moves driven
+    replans: int  # plans after the first one
+    path: tuple[Cell, ...]  # driven cells, start first (len = moves + 1)
+    discovered: tuple[Cell, ...] = field(repr=False)  # cells the belief had free, sensed occupied
+    planned_moves: int | None = None  # moves of the first plan (None: no path at the start)
+
+    @property
+    def visited(self) -> int:
+        """The method's "path steps": cells visited including the start (moves + 1)."""
+        return self.moves + 1
+
+    @property
+    def reached(self) -> bool:
+        return self.outcome is Outcome.REACHED
+
+    def to_dict(self, with_cells: bool = True) -> dict:
+        d: dict = {
+            "outcome": self.outcome.value,
+            "moves": self.moves,
+            "replans": self.replans,
+            "planned_moves": self.planned_moves,
+            "discovered_obstacles": len(self.discovered),
+        }
+        if with_cells:
+            d["path"] = [list(c) for c in self.path]
+        return d
+
+
+def _round_away(x: np.ndarray) -> np.ndarray:
+    """Round half away from zero, so rays in mirrored directions are mirror images."""
+    return (np.sign(x) * np.floor(np.abs(x) + 0.5)).astype(np.int64)
+
+
+def _line(dr: int, dc: int) -> np.ndarray:
+    """Digital line from (0, 0) (excluded) to (dr, dc) (included): (n, 2) offsets in order."""
+    n = max(abs(dr), abs(dc))
+    t = np.arange(1, n + 1, dtype=np.float64) / n
+    return np.stack([_round_away(dr * t), _round_away(dc * t)], axis=1)
+
+
+@functools.lru_cache(maxsize=16)
+def sensor_rays(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rays of a 360-degree sensor of ``radius`` cells, traced once per radius.
+
+    Returns ``(dr, dc, length)``: ``dr``/``dc`` (n_rays, L) int32 cell offsets from the sensor
+    along each ray, nearest first, padded past ``length[i]``; every cell (other than the sensor's
+    own) within ``radius`` (Euclidean) lies on at least one ray. Rays go to the disk's boundary
+    cells; any cell that no boundary ray crosses gets a ray of its own. A ray is cut at its first
+    cell beyond ``radius`` (rounding can step just outside near the rim).
+    """
+    r_int = int(math.floor(radius))
+    off = np.arange(-r_int, r_int + 1)
+    gr, gc = np.meshgrid(off, off, indexing="ij")
+    inside = gr**2 + gc**2 <= radius**2
+    inside[r_int, r_int] = False
+    # Boundary: inside cells with a 4-neighbour outside the disk.
+    pad = np.pad(inside, 1)
+    core = pad[1:-1, 1:-1]
+    boundary = core & ~(pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:])
+    r2 = radius**2
+
+    def trace(targets: np.ndarray) -> list[np.ndarray]:
+        rays = []
+        for a, b in targets:
+            line = _line(int(a), int(b))
+            far = (line**2).sum(1) > r2
+            if far.any():
+                line = line[: int(np.argmax(far))]
+            if len(line):
+                rays.append(line)
+        return rays
+
+    targets = np.stack([gr[boundary], gc[boundary]], axis=1)
+    rays = trace(targets)
+    covered = np.zeros_like(inside)
+    for ray in rays:
+        covered[ray[:, 0] + r_int, ray[:, 1] + r_int] = True
+    missing = inside & ~covered
+    rays += trace(np.stack([gr[missing], gc[missing]], axis=1))
+    length = np.array([len(r) for r in rays], dtype=np.int32)
+    width = int(length.max())
+    dr = np.zeros((len(rays), width), dtype=np.int32)
+    dc = np.zeros((len(rays), width), dtype=np.int32)
+    for i, ray in enumerate(rays):
+        dr[i, : len(ray)] = ray[:, 0]
+        dc[i, : len(ray)] = ray[:, 1]
+    for a in (dr, dc, length):
+        a.setflags(write=False)
+    return dr, dc, length
+
+
+@numba.njit(cache=True, nogil=True)
+def _sense_kernel(gt, belief, discovered, r0, c0, dr, dc, length, full):  # pragma: no cover
+    """Write seen ground truth into ``belief``; mark free->occupied flips in ``discovered``.
+
+    Returns the number of cells that turned occupied. ``full`` False: only the 8 neighbours.
+    """
+    rows, cols = gt.shape
+    flips = 0
+    # The robot's own cell and its 8 neighbours are always seen (nothing can hide an adjacent
+    # cell), so the next move is always checked against the truth.
+    for a in range(-1, 2):
+        for b in range(-1, 2):
+            r = r0 + a
+            c = c0 + b
+            if r < 0 or r >= rows or c < 0 or c >= cols:
+                continue
+            if gt[r, c]:
+                if not belief[r, c]:
+                    belief[r, c] = True
+                    discovered[r, c] = True
+                    flips += 1
+            else:
+                belief[r, c] = False
+    if not full:
+        return flips
+    for i in range(dr.shape[0]):
+        for k in range(length[i]):
+            r = r0 + dr[i, k]
+            c = c0 + dc[i, k]
+            if r < 0 or r >= rows or c < 0 or c >= cols:
+                break
+            if gt[r, c]:
+                if not belief[r, c]:
+                    belief[r, c] = True
+                    discovered[r, c] = True
+                    flips += 1
+                break  # the obstacle is seen; what lies behind it is not
+            belief[r, c] = False
+    return flips
+
+
+def sense(
+    gt: np.ndarray,
+    belief: np.ndarray,
+    cell: Cell,
+    radius: float,
+    discovered: np.ndarray | None = None,
+    full: bool = True,
+) -> int:
+    """One sense step from ``cell``: update ``belief`` (H, W) bool in place from ``gt`` (H, W)
+    bool; cells that flip free -> occupied are also set in ``discovered`` when given.
+
+    Returns how many cells flipped to occupied. ``full=False`` senses only the 8 neighbours.
+    """
+    dr, dc, length = sensor_rays(float(radius))
+    if discovered is None:
+        discovered = np.zeros(gt.shape, dtype=bool)
+    return int(
+        _sense_kernel(gt, belief, discovered, int(cell[0]), int(cell[1]), dr, dc, length, full)
+    )
+
+
+def visible_mask(gt: np.ndarray, cell: Cell, radius: float) -> np.ndarray:
+    """Cells (H, W) bool a sensor at ``cell`` sees on ``gt`` within ``radius`` cells."""
+    gt = np.ascontiguousarray(gt, dtype=bool)
+    # Seen cells are exactly those whose belief gets written: start from "everything occupied
+    # and unseen" twice with opposite values and compare.
+    a = np.zeros(gt.shape, dtype=bool)
+    b = np.ones(gt.shape, dtype=bool)
+    sense(gt, a, cell, radius)
+    sense(gt, b, cell, radius)
+    return (a == gt) & (b == gt)
+
+
+def _check_cell(name: str, cell: Sequence[int], shape: tuple[int, int]) -> Cell:
+    if len(cell) != 2:
+        raise ValueError(f"{name} must be (row, col), got {cell!r}")
+    r, c = int(cell[0]), int(cell[1])
+    if not (0 <= r < shape[0] and 0 <= c < shape[1]):
+        raise ValueError(f"{name} {(r, c)} lies outside the {shape[0]}x{shape[1]} grid")
+    return r, c
+
+
+def _blocked(belief: np.ndarray, pr: np.ndarray, pc: np.ndarray, corner_cutting: bool) -> bool:
+    """Does the path (cells ``pr``, ``pc``, the robot on the first) cross a believed obstacle?
+
+    Without corner cutting a diagonal move is also blocked by an occupied orthogonal neighbour,
+    as A* sees it.
+    """
+    if belief[pr[1:], pc[1:]].any():
+        return True
+    if corner_cutting:
+        return False
+    return bool(belief[pr[:-1], pc[1:]].any() or belief[pr[1:], pc[:-1]].any())
+
+
+def simulate(
+    belief: np.ndarray,
+    gt: np.ndarray,
+    start: Sequence[int],
+    goal: Sequence[int],
+    config: SimConfig = SimConfig(),
+) -> TrialResult:
+    """Drive from ``start`` to ``goal`` (row, col) planning on ``belief`` (H, W) bool (True =
+    obstacle; copied, not changed) while the world is ``gt`` (H, W) bool. See the module doc.
+
+    ValueError if the grids differ in shape, start or goal lie outside the grid or on a
+    ground-truth obstacle, or the goal is an obstacle on the belief (no plan could ever end there;
+    sample trials free on every map).
+    """
+    gt = np.ascontiguousarray(gt, dtype=bool)
+    belief = np.array(belief, dtype=bool, copy=True, order="C")
+    if belief.shape != gt.shape or gt.ndim != 2:
+        raise ValueError(f"belief shape {belief.shape} != ground-truth shape {gt.shape}")
+    start = _check_cell("start", start, gt.shape)
+    goal = _check_cell("goal", goal, gt.shape)
+    for name, cell in (("start", start), ("goal", goal)):
+        if gt[cell]:
+            raise ValueError(f"{name} {cell} is a ground-truth obstacle")
+    if belief[goal]:
+        raise ValueError(f"goal {goal} is an obstacle on the belief map")
+    dr, dc, length = sensor_rays(float(config.sensor_range))
+    budget = config.budget_for(gt.shape)
+    discovered = np.zeros(gt.shape, dtype=bool)
+
+    def finish(outcome: Outcome, driven: list[Cell], replans: int, planned: int | None):
+        found = np.argwhere(discovered)
+        return TrialResult(
+            outcome=outcome,
+            moves=len(driven) - 1,
+            replans=replans,
+            path=tuple(driven),
+            discovered=tuple((int(r), int(c)) for r, c in found),
+            planned_moves=planned,
+        )
+
+    pos = start
+    driven: list[Cell] = [pos]
+    _sense_kernel(gt, belief, discovered, pos[0], pos[1], dr, dc, length, True)
+    plan = astar(belief, pos, goal, corner_cutting=config.corner_cutting)
+    if plan is None:
+        return finish(Outcome.NO_PATH, driven, 0, None)
+    planned = len(plan) - 1
+    replans = 0
+    pr = np.array([p[0] for p in plan], dtype=np.intp)
+    pc = np.array([p[1] for p in plan], dtype=np.intp)
+    idx = 0  # plan[idx] is where the robot stands
+    moves = 0
+    while pos != goal:
+        if moves >= budget:
+            return finish(Outcome.BUDGET, driven, replans, planned)
+        full = moves % config.sense_every == 0
+        flips = _sense_kernel(gt, belief, discovered, pos[0], pos[1], dr, dc, length, full)
+        # Only a free -> occupied flip can block the remaining path.
+        if flips and _blocked(belief, pr[idx:], pc[idx:], config.corner_cutting):
+            replans += 1
+            plan = astar(belief, pos, goal, corner_cutting=config.corner_cutting)
+            if plan is None:
+                return finish(Outcome.NO_PATH, driven, replans, planned)
+            pr = np.array([p[0] for p in plan], dtype=np.intp)
+            pc = np.array([p[1] for p in plan], dtype=np.intp)
+            idx = 0
+        idx += 1
+        pos = (int(pr[idx]), int(pc[idx]))
+        driven.append(pos)
+        moves += 1
+    return finish(Outcome.REACHED, driven, replans, planned)

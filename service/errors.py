@@ -1,0 +1,80 @@
+"""One JSON error shape for every 4xx/5xx the service sends, and the handlers that make it.
+
+Body: ``{"error": {"status": 422, "field": "scan", "reason": "..."}}``. ``field`` names the
+form field (or query/path parameter) at fault, or is null when no single field is.
+FastAPI's own validation errors and Starlette's HTTP errors (404, 405) are rewritten to it.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+__all__ = ["ServiceError", "error_response", "install_error_handlers"]
+
+log = logging.getLogger("service")
+
+
+class ServiceError(Exception):
+    """A request the service refuses: HTTP ``status``, the ``field`` at fault and why."""
+
+    def __init__(
+        self,
+        status: int,
+        field: str | None,
+        reason: str,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(f"{field}: {reason}" if field else reason)
+        self.status = status
+        self.field = field
+        self.reason = reason
+        self.headers = headers or {}
+
+
+def error_response(
+    status: int, field: str | None, reason: str, headers: dict[str, str] | None = None
+) -> JSONResponse:
+    body = {"error": {"status": status, "field": field, "reason": reason}}
+    return JSONResponse(body, status_code=status, headers=headers)
+
+
+def _field_of(loc: tuple | list) -> str | None:
+    # FastAPI locations look like ("body", "goal") or ("query", "x"); the first is the source.
+    parts = [str(p) for p in loc[1:]] if len(loc) > 1 else [str(p) for p in loc]
+    return ".".join(parts) or None
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Route every exception the app can raise to the one JSON error shape."""
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
+        return error_response(exc.status, exc.field, exc.reason, exc.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        if not errors:
+            return error_response(422, None, "invalid request")
+        first = errors[0]
+        field = _field_of(first.get("loc", ()))
+        msg = str(first.get("msg", "invalid value"))
+        if first.get("type") == "missing":
+            msg = "required field is missing"
+        more = f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else ""
+        return error_response(422, field, msg + more)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return error_response(exc.status_code, None, str(exc.detail), dict(exc.headers or {}))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception) -> JSONResponse:
+        # A bug, not bad input: log the traceback, answer in the same shape without details.
+        log.exception("unhandled error while serving a request")
+        return error_response(500, None, f"internal error ({type(exc).__name__})")

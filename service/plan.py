@@ -1,0 +1,346 @@
+"""The service's pipeline glue: decoded sensor input -> semantic BEV -> completed BEV -> path.
+
+Every stage is a library call (``perception.bev``, the inpainter, ``planning.grid``,
+``planning.astar``); this module only wires them together, times them, and turns planning
+problems a client caused (start outside the grid, goal inside a wall) into ``ServiceError``.
+
+The unknown policies, as the planner sees cells without a class (train id 0):
+
+* ``inpaint``: the inpainter fills the cells inside the hull; cells it leaves unknown (outside
+  the hull) are then free (the method's planner drove through grey space too).
+* ``free``: every unknown cell is free (the optimistic baseline).
+* ``occupied``: every unknown cell is an obstacle (the pessimistic one).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+from perception.bev import hull_mask, points_to_bev, scan_to_bev
+from perception.grid import GridSpec
+from perception.io import Calib
+from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
+from planning.astar import astar
+from planning.grid import UnknownPolicy, obstacle_grid
+from service.errors import ServiceError
+
+__all__ = [
+    "UnknownMode",
+    "StereoInput",
+    "LidarInput",
+    "BevInput",
+    "PlanQuery",
+    "PlanOutcome",
+    "Models",
+    "Timer",
+    "build_bev",
+    "plan",
+    "fuse_pixel_labels",
+    "path_length_m",
+]
+
+
+class UnknownMode(str, Enum):
+    """How cells the sensor did not see are treated (module docstring)."""
+
+    INPAINT = "inpaint"
+    FREE = "free"
+    OCCUPIED = "occupied"
+
+
+@dataclass(frozen=True, eq=False)
+class StereoInput:
+    """A rectified colour pair (H, W, 3) uint8 RGB and optional per-pixel train ids (H, W)."""
+
+    left: np.ndarray
+    right: np.ndarray
+    pixel_train: np.ndarray | None
+    calib: Calib
+
+
+@dataclass(frozen=True, eq=False)
+class LidarInput:
+    """A scan (N, 4) float32 with per-point train ids (N,), or a left image to take them from.
+
+    ``pixel_train`` (H, W) are the left image's per-pixel train ids (from the client or from
+    the segmentation model); ``image_size`` (W, H) is image_2's, for the camera-FOV filter.
+    """
+
+    points: np.ndarray
+    point_train: np.ndarray | None
+    left: np.ndarray | None
+    pixel_train: np.ndarray | None
+    calib: Calib
+    image_size: tuple[int, int]
+
+
+@dataclass(frozen=True, eq=False)
+class BevInput:
+    """A BEV given directly: train ids (H, W) uint8 and the inpaint mask (H, W) bool."""
+
+    classes: np.ndarray
+    mask: np.ndarray
+
+
+SensorInput = StereoInput | LidarInput | BevInput
+
+
+@dataclass(frozen=True)
+class PlanQuery:
+    """Where to plan: metres in the velodyne frame; ``start=None`` means the sensor (0, 0)."""
+
+    goal: tuple[float, float]
+    start: tuple[float, float] | None = None
+    unknown: UnknownMode = UnknownMode.INPAINT
+
+
+@dataclass
+class Models:
+    """What the service loaded at start-up. A missing model carries the reason it is missing.
+
+    inpainter: callable ``(classes, mask) -> result`` with ``.classes``, ``.obstacle_prob``,
+        attributes ``name`` and ``version``.
+    segmenter: callable ``rgb (H, W, 3) uint8 -> train ids (H, W) uint8``.
+    stereo: callable ``(left, right, calib) -> (xyz_velo (N, 3), pixel_index (N,))``.
+    """
+
+    inpainter: Any | None = None
+    inpainter_error: str | None = "not loaded"
+    segmenter: Callable[[np.ndarray], np.ndarray] | None = None
+    segmenter_error: str | None = "not loaded"
+    stereo: Callable[[np.ndarray, np.ndarray, Calib], tuple[np.ndarray, np.ndarray]] | None = None
+    stereo_error: str | None = "not loaded"
+
+
+class Timer:
+    """Wall-clock milliseconds per named stage (``with timer("bev"): ...``)."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[stage] = self.ms.get(stage, 0.0) + (time.perf_counter() - t0) * 1e3
+
+
+@dataclass(eq=False)
+class PlanOutcome:
+    """Everything a response needs. Arrays are on ``grid`` in BEV image order (row 0 = y_max).
+
+    input_classes/input_mask: the BEV before completion. classes: after the unknown policy
+    (inpainted cells filled; 0 where still unknown). obstacle_prob: (H, W) float32 in [0, 1].
+    occupied: the grid A* planned on. path: (row, col) cells start..goal, None if no path.
+    """
+
+    grid: GridSpec
+    input_kind: str
+    unknown: UnknownMode
+    input_classes: np.ndarray
+    input_mask: np.ndarray
+    classes: np.ndarray
+    obstacle_prob: np.ndarray
+    occupied: np.ndarray
+    start_xy: tuple[float, float]
+    goal_xy: tuple[float, float]
+    start_cell: tuple[int, int]
+    goal_cell: tuple[int, int]
+    start_default: bool
+    path: list[tuple[int, int]] | None
+    length_m: float | None
+    model: tuple[str, str] | None
+    timings_ms: dict[str, float]
+    calib: Calib | None = None
+    calib_source: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def status(self) -> str:
+        return "ok" if self.path is not None else "no_path"
+
+
+def fuse_pixel_labels(points: np.ndarray, pixel_train: np.ndarray, calib: Calib) -> np.ndarray:
+    """Camera-lidar fusion: each point (N, 3|4) takes the train id of the image_2 pixel it
+    projects to (``P2 . Tr . X``); points behind the camera or outside the image get 0."""
+    h, w = pixel_train.shape
+    uv, depth = calib.project(points[:, :3], cam=2)
+    ok = np.isfinite(uv).all(axis=1) & (depth > 0.1)
+    u = np.zeros(len(points), np.int64)
+    v = np.zeros(len(points), np.int64)
+    u[ok] = np.floor(uv[ok, 0]).astype(np.int64)
+    v[ok] = np.floor(uv[ok, 1]).astype(np.int64)
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.zeros(len(points), np.uint8)
+    out[ok] = pixel_train[v[ok], u[ok]]
+    return out
+
+
+def _segment(models: Models, rgb: np.ndarray, field_name: str, timer: Timer) -> np.ndarray:
+    if models.segmenter is None:
+        raise ServiceError(
+            422,
+            "labels",
+            f"no segmentation model is loaded ({models.segmenter_error}): send per-pixel "
+            f"labels for the '{field_name}' image",
+        )
+    with timer("segmentation"):
+        return np.asarray(models.segmenter(rgb), dtype=np.uint8)
+
+
+def build_bev(
+    inp: SensorInput, models: Models, grid: GridSpec, timer: Timer
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor input -> (train ids (H, W) uint8, inpaint mask (H, W) bool) on ``grid``."""
+    if isinstance(inp, BevInput):
+        return inp.classes, inp.mask
+    if isinstance(inp, LidarInput):
+        train = inp.point_train
+        if train is None:
+            pixel = inp.pixel_train
+            if pixel is None:
+                pixel = _segment(models, inp.left, "left", timer)
+            with timer("fusion"):
+                train = fuse_pixel_labels(inp.points, pixel, inp.calib)
+        with timer("bev"):
+            bev = scan_to_bev(inp.points, train, inp.calib, inp.image_size, grid)
+        return bev.classes, bev.mask
+    # Stereo: disparity -> points in the velodyne frame, each remembering its pixel.
+    if models.stereo is None:
+        raise ServiceError(
+            503, "left", f"stereo matching is not available in this build ({models.stereo_error})"
+        )
+    pixel = inp.pixel_train if inp.pixel_train is not None else _segment(
+        models, inp.left, "left", timer
+    )
+    with timer("stereo"):
+        xyz, pixel_index = models.stereo(inp.left, inp.right, inp.calib)
+    with timer("bev"):
+        train = pixel.reshape(-1)[pixel_index]
+        classes = points_to_bev(xyz, train, grid)
+        mask = hull_mask(classes)
+    return classes, mask
+
+
+def _cell_of(
+    grid: GridSpec, xy: tuple[float, float], field_name: str
+) -> tuple[int, int]:
+    r, c = grid.xy_to_cell(np.array(xy[0]), np.array(xy[1]))
+    if not bool(grid.contains(r, c)):
+        raise ServiceError(
+            422,
+            field_name,
+            f"({xy[0]:g}, {xy[1]:g}) m lies outside the grid (x in [{grid.x_min:g}, "
+            f"{grid.x_max:g}), y in [{grid.y_min:g}, {grid.y_max:g}) m, velodyne frame)",
+        )
+    return int(r), int(c)
+
+
+def _check_free(
+    occupied: np.ndarray,
+    classes: np.ndarray,
+    observed: np.ndarray,
+    cell: tuple[int, int],
+    xy: tuple[float, float],
+    field_name: str,
+    unknown: UnknownMode,
+) -> None:
+    if not occupied[cell]:
+        return
+    cls = int(classes[cell])
+    if cls == 0:
+        what = f"unknown space, which unknown={unknown.value} treats as an obstacle"
+    elif observed[cell]:
+        what = f"an obstacle ({TRAIN_NAMES[cls]})"
+    else:
+        what = f"an obstacle the inpainting model imagined ({TRAIN_NAMES[cls]})"
+    raise ServiceError(
+        422, field_name, f"({xy[0]:g}, {xy[1]:g}) m, cell {cell}, lies in {what}"
+    )
+
+
+def path_length_m(path: list[tuple[int, int]], resolution: float) -> float:
+    """Length of a cell path in metres: straight moves ``resolution``, diagonals sqrt(2) x."""
+    if len(path) < 2:
+        return 0.0
+    d = np.abs(np.diff(np.asarray(path, dtype=np.int64), axis=0)).sum(axis=1)
+    return float(np.where(d == 2, math.sqrt(2.0), 1.0).sum() * resolution)
+
+
+def plan(
+    inp: SensorInput, query: PlanQuery, models: Models, grid: GridSpec, timer: Timer
+) -> PlanOutcome:
+    """Run the pipeline on one decoded input. Raises ``ServiceError`` for client problems."""
+    # Check the endpoints before any heavy stage: a goal outside the map fails fast.
+    goal_cell = _cell_of(grid, query.goal, "goal")
+    start_xy = query.start if query.start is not None else (0.0, 0.0)
+    start_cell = _cell_of(grid, start_xy, "start")
+    if query.unknown is UnknownMode.INPAINT and models.inpainter is None:
+        raise ServiceError(
+            503,
+            "unknown",
+            f"the inpainting model is not loaded ({models.inpainter_error}); "
+            "use unknown=free or unknown=occupied",
+        )
+
+    input_classes, input_mask = build_bev(inp, models, grid, timer)
+    model_info: tuple[str, str] | None = None
+    if query.unknown is UnknownMode.INPAINT:
+        with timer("inpaint"):
+            result = models.inpainter(input_classes, input_mask)
+        classes = np.asarray(result.classes, dtype=np.uint8)
+        prob = np.asarray(result.obstacle_prob, dtype=np.float32)
+        model_info = (str(models.inpainter.name), str(models.inpainter.version))
+        policy = UnknownPolicy.FREE
+    else:
+        classes = input_classes
+        policy = UnknownPolicy(query.unknown.value)
+        prob = OBSTACLE_TRAIN[classes].astype(np.float32)
+        if policy is UnknownPolicy.OCCUPIED:
+            prob[classes == 0] = 1.0
+
+    with timer("plan"):
+        occupied = obstacle_grid(classes, policy)
+        notes: list[str] = []
+        if query.start is None and occupied[start_cell]:
+            # The robot stands at the sensor: its own cell is free whatever the map says.
+            occupied[start_cell] = False
+            notes.append("the sensor's cell was marked free: the robot stands there")
+        observed = input_classes > 0
+        for name, cell, xy in (("start", start_cell, start_xy), ("goal", goal_cell, query.goal)):
+            _check_free(occupied, classes, observed, cell, xy, name, query.unknown)
+        path = astar(occupied, start_cell, goal_cell)
+    length = path_length_m(path, grid.resolution) if path is not None else None
+    calib = inp.calib if isinstance(inp, StereoInput | LidarInput) else None
+    return PlanOutcome(
+        grid=grid,
+        input_kind={StereoInput: "stereo", LidarInput: "lidar", BevInput: "bev"}[type(inp)],
+        unknown=query.unknown,
+        input_classes=input_classes,
+        input_mask=input_mask,
+        classes=classes,
+        obstacle_prob=prob,
+        occupied=occupied,
+        start_xy=start_xy,
+        goal_xy=query.goal,
+        start_cell=start_cell,
+        goal_cell=goal_cell,
+        start_default=query.start is None,
+        path=path,
+        length_m=length,
+        model=model_info,
+        timings_ms=timer.ms,
+        calib=calib,
+        notes=notes,
+    )
+

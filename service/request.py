@@ -1,0 +1,266 @@
+"""``POST /plan`` requests: which file combinations are allowed, media checks, decoding, and
+the job one worker runs (decode -> plan -> JSON or PNG body).
+
+Inputs (multipart form fields):
+
+* stereo: ``left`` + ``right`` (PNG/JPEG, same size), optional ``labels`` (an id or colour
+  image of the left view, see ``labels_format``) and ``calib``;
+* lidar: ``scan`` (.bin) + ``labels`` (.label), or ``scan`` + ``left`` (points take the classes
+  of the left image's pixels: from ``labels`` if it is an image, else from the segmentation
+  model), optional ``calib``;
+* ``bev``: a BEV colour PNG in the method's convention, alone.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from perception.grid import GridSpec
+from perception.io import KITTI_IMAGE_SIZES, Calib
+from perception.io.sequence import DEFAULT_IMAGE_SIZE
+from perception.labels import raw_to_train
+from service.decode import (
+    LabelsFormat,
+    decode_bev_image,
+    decode_calib,
+    decode_image,
+    decode_label_image,
+    decode_point_labels,
+    decode_scan,
+    sniff_image,
+)
+from service.errors import ServiceError
+from service.plan import (
+    BevInput,
+    LidarInput,
+    Models,
+    PlanQuery,
+    SensorInput,
+    StereoInput,
+    Timer,
+    plan,
+)
+from service.render import encode_png, render_panel
+from service.schemas import build_response
+
+__all__ = [
+    "FILE_FIELDS",
+    "VALUE_FIELDS",
+    "INCLUDE_CHOICES",
+    "OutputFormat",
+    "Upload",
+    "PlanJob",
+    "input_kind",
+    "check_media",
+    "parse_include",
+    "decode_input",
+    "run_job",
+    "default_calib",
+    "DEFAULT_CALIB_NAME",
+]
+
+FILE_FIELDS: tuple[str, ...] = ("left", "right", "labels", "calib", "scan", "bev")
+VALUE_FIELDS: tuple[str, ...] = ("start", "goal", "unknown", "format", "include", "labels_format")
+INCLUDE_CHOICES: tuple[str, ...] = ("semantic", "probability", "panel")
+DEFAULT_CALIB_NAME = "default: KITTI odometry seq 03 intrinsics, ideal velodyne->camera mount"
+
+
+class OutputFormat(str, Enum):
+    JSON = "json"
+    PNG = "png"
+
+
+@dataclass(frozen=True)
+class Upload:
+    """One uploaded file: its form field, bytes and the content type the client declared."""
+
+    field: str
+    data: bytes
+    content_type: str | None = None
+
+
+@dataclass(frozen=True)
+class PlanJob:
+    """A checked request, ready for a worker."""
+
+    files: dict[str, Upload]
+    query: PlanQuery
+    fmt: OutputFormat = OutputFormat.JSON
+    include: frozenset[str] = field(default_factory=frozenset)
+    labels_format: LabelsFormat = LabelsFormat.KITTI_RAW
+
+
+def default_calib() -> Calib:
+    """The calibration used when a request has none: the synthetic KITTI-like rig."""
+    from perception.synth.stereo import kitti_calib
+
+    return kitti_calib()
+
+
+def _image_size_for(calib: Calib) -> tuple[int, int]:
+    for focal, size in KITTI_IMAGE_SIZES.items():
+        if abs(calib.focal - focal) < 1e-2:
+            return size
+    return DEFAULT_IMAGE_SIZE
+
+
+def input_kind(present: set[str]) -> str:
+    """Which input a set of file fields is ('stereo', 'lidar', 'bev'); 422 for anything else."""
+    if "bev" in present:
+        extra = sorted(present - {"bev"})
+        if extra:
+            raise ServiceError(422, extra[0], "a 'bev' upload takes no other files")
+        return "bev"
+    if "scan" in present:
+        if "right" in present:
+            raise ServiceError(422, "right", "a scan takes 'labels' or 'left', not a stereo pair")
+        if not present & {"labels", "left"}:
+            raise ServiceError(
+                422,
+                "labels",
+                "a scan needs per-point classes: send 'labels' (.label) or a 'left' image "
+                "to take them from",
+            )
+        return "lidar"
+    if "left" in present or "right" in present:
+        missing = "right" if "left" in present else "left"
+        if missing not in present:
+            raise ServiceError(422, missing, "stereo input needs both 'left' and 'right'")
+        return "stereo"
+    if present:
+        first = sorted(present)[0]
+        raise ServiceError(
+            422, first, f"'{first}' alone is no input: send left+right, scan, or bev"
+        )
+    raise ServiceError(
+        422, None, "no input: send 'left'+'right' (stereo), 'scan' (lidar) or 'bev' files"
+    )
+
+
+_IMAGE_TYPES = {"image/png", "image/jpeg", "image/jpg", "image/pjpeg"}
+_BINARY_TYPES = {"application/octet-stream", "application/x-binary", "binary/octet-stream"}
+_TEXT_TYPES = {"text/plain"}
+
+
+def _allowed_types(field_name: str, kind: str) -> set[str]:
+    if field_name in ("left", "right", "bev") or (field_name == "labels" and kind == "stereo"):
+        return _IMAGE_TYPES
+    if field_name == "calib":
+        return _TEXT_TYPES
+    if field_name == "labels":  # lidar: a .label or a labels image of the left view
+        return _BINARY_TYPES | _IMAGE_TYPES
+    return set()  # scan: binary only
+
+
+def check_media(up: Upload, kind: str) -> None:
+    """415 when the declared content type cannot be what the field holds.
+
+    ``application/octet-stream`` (and no type) is accepted everywhere: it is what clients send
+    when they do not know; the bytes are checked when decoded.
+    """
+    ctype = (up.content_type or "").split(";")[0].strip().lower()
+    if not ctype or ctype in _BINARY_TYPES:
+        return
+    allowed = _allowed_types(up.field, kind)
+    if ctype not in allowed:
+        expect = ", ".join(sorted(allowed | {"application/octet-stream"}))
+        raise ServiceError(415, up.field, f"content type {ctype!r} is not accepted (use {expect})")
+
+
+def parse_include(text: str | None) -> frozenset[str]:
+    items = [t.strip() for t in (text or "").split(",") if t.strip()]
+    bad = [t for t in items if t not in INCLUDE_CHOICES]
+    if bad:
+        raise ServiceError(
+            422, "include", f"unknown layer {bad[0]!r} (choose from {', '.join(INCLUDE_CHOICES)})"
+        )
+    return frozenset(items)
+
+
+def _calib_of(files: dict[str, Upload]) -> tuple[Calib, str]:
+    if "calib" in files:
+        return decode_calib(files["calib"].data), "upload"
+    return default_calib(), DEFAULT_CALIB_NAME
+
+
+def _check_same_size(a: np.ndarray, b: np.ndarray, field_name: str, other: str) -> None:
+    if a.shape[:2] != b.shape[:2]:
+        raise ServiceError(
+            422,
+            field_name,
+            f"{field_name} is {b.shape[1]}x{b.shape[0]} px but {other} is "
+            f"{a.shape[1]}x{a.shape[0]} px (must be equal)",
+        )
+
+
+def decode_input(job: PlanJob, grid: GridSpec) -> tuple[SensorInput, str | None]:
+    """Decode the uploads of a checked job -> (sensor input, calib source or None)."""
+    files = job.files
+    kind = input_kind(set(files))
+    if kind == "bev":
+        classes, mask = decode_bev_image(files["bev"].data, grid)
+        return BevInput(classes=classes, mask=mask), None
+    calib, source = _calib_of(files)
+    left = decode_image(files["left"].data, "left") if "left" in files else None
+    if kind == "stereo":
+        right = decode_image(files["right"].data, "right")
+        _check_same_size(left, right, "right", "left")
+        pixel = None
+        if "labels" in files:
+            pixel = decode_label_image(files["labels"].data, "labels", job.labels_format)
+            _check_same_size(left, pixel, "labels", "left")
+        return StereoInput(left=left, right=right, pixel_train=pixel, calib=calib), source
+    points = decode_scan(files["scan"].data)
+    point_train = pixel = None
+    if "labels" in files:
+        data = files["labels"].data
+        if left is not None and sniff_image(data) is not None:
+            pixel = decode_label_image(data, "labels", job.labels_format)
+            _check_same_size(left, pixel, "labels", "left")
+        elif left is not None:
+            raise ServiceError(
+                422,
+                "labels",
+                "with a scan and a left image, labels must be a labels image of the left view "
+                "(or leave labels out to segment the image)",
+            )
+        else:
+            point_train = raw_to_train(decode_point_labels(data, len(points)))
+    size = (left.shape[1], left.shape[0]) if left is not None else _image_size_for(calib)
+    lidar = LidarInput(
+        points=points,
+        point_train=point_train,
+        left=left,
+        pixel_train=pixel,
+        calib=calib,
+        image_size=size,
+    )
+    return lidar, source
+
+
+def run_job(job: PlanJob, models: Models, grid: GridSpec) -> tuple[bytes, str, dict[str, str]]:
+    """One request's whole CPU work (in a worker thread) -> (body, media type, headers)."""
+    t0 = time.perf_counter()
+    timer = Timer()
+    with timer("decode"):
+        inp, calib_source = decode_input(job, grid)
+    out = plan(inp, job.query, models, grid, timer)
+    out.calib_source = calib_source
+    panel = None
+    if job.fmt is OutputFormat.PNG or "panel" in job.include:
+        with timer("render"):
+            panel = encode_png(render_panel(out))
+    headers = {"X-Plan-Status": out.status}
+    if out.length_m is not None:
+        headers["X-Path-Length-M"] = f"{out.length_m:.3f}"
+    if job.fmt is OutputFormat.PNG:
+        timer.ms["total"] = (time.perf_counter() - t0) * 1e3
+        headers["X-Timings-Ms"] = ",".join(f"{k}={v:.1f}" for k, v in timer.ms.items())
+        return panel, "image/png", headers
+    timer.ms["total"] = (time.perf_counter() - t0) * 1e3
+    body = build_response(out, job.include, panel if "panel" in job.include else None)
+    return body.model_dump_json().encode("utf-8"), "application/json", headers

@@ -1,0 +1,63 @@
+"""Configuration of the HTTP service (one frozen pydantic model, filled by ``imagine serve``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["ServiceSettings", "MB"]
+
+MB = 1024 * 1024
+
+
+class ServiceSettings(BaseModel):
+    """What the app needs to start: model weights, device, pool sizes and upload limits."""
+
+    model_config = ConfigDict(frozen=True)
+
+    weights: Path | None = Field(
+        default=None,
+        description=(
+            "Inpainting checkpoint. None: the shipped default (weights/inpaint.pt); if that file "
+            "is absent the service still starts and answers unknown=inpaint with 503."
+        ),
+    )
+    require_weights: bool = Field(
+        default=False,
+        description="Fail at start-up when the inpainting checkpoint cannot be loaded.",
+    )
+    seg_weights: Path | None = Field(
+        default=None,
+        description=(
+            "DeepLabv3+ checkpoint for images sent without labels. None: no segmentation "
+            "model; such requests get a 422 asking for labels."
+        ),
+    )
+    seg_backbone: Literal["mobilenet", "resnet101"] = Field(
+        default="mobilenet", description="Backbone of the segmentation checkpoint."
+    )
+    seg_classes: Literal["cityscapes", "kitti"] = Field(
+        default="cityscapes",
+        description="What the segmentation checkpoint predicts: 19 Cityscapes or 20 KITTI ids.",
+    )
+    device: str = Field(default="cpu", description="torch device for the models.")
+    workers: int = Field(default=1, ge=1, le=64, description="Plans computed at the same time.")
+    queue: int = Field(
+        default=8, ge=0, le=4096, description="Requests that may wait for a worker; more get 503."
+    )
+    max_upload_mb: float = Field(default=20.0, gt=0, description="Limit per uploaded file, MB.")
+    torch_threads: int | None = Field(
+        default=None, ge=1, le=256, description="torch.set_num_threads at start-up (None: keep)."
+    )
+    retry_after_s: int = Field(
+        default=1, ge=1, le=3600, description="Retry-After seconds sent with a 503 when busy."
+    )
+    warmup: bool = Field(
+        default=True, description="Run one tiny plan at start-up so the first request is fast."
+    )
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * MB)

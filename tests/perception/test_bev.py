@@ -1,0 +1,192 @@
+"""Semantic BEV: cell rule, camera-view filter, hull mask, voxel ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from perception.bev import (
+    DEFAULT_GRID,
+    Bev,
+    BevConfig,
+    GridSpec,
+    camera_fov_mask,
+    hull_mask,
+    points_to_bev,
+    scan_to_bev,
+    voxels_to_bev,
+)
+from perception.io import VOXEL_SHAPE, voxel_centres
+from perception.labels import raw_to_train
+from tests.perception.test_io import seq00_calib
+
+ROAD, CAR, TERRAIN, VEG, BUILDING = 9, 1, 17, 15, 13
+IMG = (1241, 376)
+
+
+def test_grid_reexported() -> None:
+    from perception import grid
+
+    assert GridSpec is grid.GridSpec and DEFAULT_GRID is grid.DEFAULT_GRID
+
+
+def test_points_to_bev_hand_built_cells() -> None:
+    pts = np.array(
+        [
+            [10.1, 0.1, -1.7],  # A: road on the ground ...
+            [10.15, 0.05, -0.5],  # A: ... under a car roof -> car (highest wins)
+            [20.1, 5.1, -1.7],  # B: terrain ...
+            [20.1, 5.1, 2.0],  # B: ... under a tree crown above the ceiling -> terrain
+            [30.1, -5.1, -1.0],  # C: unlabelled only -> unknown
+            [40.1, 0.1, -2.5],  # D: below z_min -> outlier, unknown
+            [1.0, 0.1, -0.5],  # E: closer than min_range -> dropped
+            [-1.0, 0.1, -1.7],  # F: behind the grid -> dropped
+            [5.1, -20.1, -1.7],  # G: road, right of the car (y < 0): lower half
+        ]
+    )
+    train = np.array([ROAD, CAR, TERRAIN, VEG, 0, ROAD, ROAD, ROAD, ROAD], np.uint8)
+    bev = points_to_bev(pts, train, DEFAULT_GRID, BevConfig())
+    assert bev.shape == (256, 256) and bev.dtype == np.uint8
+    # row = floor((25.6 - y) / 0.2), col = floor(x / 0.2)
+    expected = {(127, 50): CAR, (102, 100): TERRAIN, (228, 25): ROAD}
+    assert {tuple(rc): int(bev[tuple(rc)]) for rc in np.argwhere(bev)} == expected
+    # The ceiling moves: with z_max above the crown the tree wins the cell.
+    high = points_to_bev(pts, train, DEFAULT_GRID, BevConfig(z_max=4.4))
+    assert high[102, 100] == VEG
+
+
+def test_points_to_bev_min_points_and_grid() -> None:
+    pts = np.array([[10.1, 0.1, -1.7], [10.1, 0.1, -1.6], [12.1, 0.1, -1.7]])
+    train = np.array([ROAD, ROAD, TERRAIN], np.uint8)
+    two = points_to_bev(pts, train, DEFAULT_GRID, BevConfig(min_points=2))
+    assert np.argwhere(two).tolist() == [[127, 50]]
+    coarse = DEFAULT_GRID.scaled(2)
+    c = points_to_bev(pts, train, coarse)
+    assert c.shape == (128, 128)
+    assert c[63, 25] == ROAD and c[63, 30] == TERRAIN and np.count_nonzero(c) == 2
+
+
+def test_points_to_bev_bad_input() -> None:
+    with pytest.raises(ValueError, match="train ids have shape"):
+        points_to_bev(np.zeros((3, 3)), np.zeros(2, np.uint8))
+    with pytest.raises(ValueError, match=r"\(N, 3\) or \(N, 4\)"):
+        points_to_bev(np.zeros((3, 2)), np.zeros(3, np.uint8))
+    with pytest.raises(ValueError, match="z_max"):
+        BevConfig(z_max=-3.0)
+    assert not points_to_bev(np.full((2, 3), np.nan), np.full(2, ROAD, np.uint8)).any()
+
+
+def test_camera_fov_mask_seq00() -> None:
+    calib = seq00_calib()
+    pts = np.array(
+        [
+            [10.0, 0.0, 0.0],  # straight ahead
+            [-10.0, 0.0, 0.0],  # behind
+            [10.0, 7.0, 0.0],  # 35 deg left: inside the ~40 deg half-FOV
+            [10.0, 10.0, 0.0],  # 45 deg left: outside
+            [10.0, -10.0, 0.0],  # 45 deg right: outside
+            [10.0, 0.0, -1.73],  # ground 10 m ahead: ~10 deg down, inside
+            [4.0, 0.0, -1.73],  # ground 4 m ahead: ~25 deg down, outside
+            [10.0, 0.0, 5.0],  # 26 deg up: outside
+            [0.2, 0.0, 0.0],  # ahead of the lidar but behind cam0 (0.29 m ahead)
+        ]
+    )
+    got = camera_fov_mask(pts, calib, IMG)
+    assert got.tolist() == [True, False, True, False, False, True, False, False, False]
+    # The image size matters: a 10-px-wide image keeps only a sliver around u = 0..10.
+    assert not camera_fov_mask(pts[:1], calib, (10, 376))[0]
+
+
+def test_hull_mask_triangle() -> None:
+    classes = np.zeros((20, 20), np.uint8)
+    classes[2, 2] = ROAD
+    classes[2, 17] = ROAD
+    classes[17, 2] = CAR
+    m = hull_mask(classes)
+    assert m.dtype == bool
+    assert m[5, 5] and m[3, 10]  # inside the triangle, unknown
+    assert not m[15, 15] and not m[0, 0]  # outside
+    assert not m[2, 2] and not m[17, 2]  # observed cells are never "to inpaint"
+    # Lattice points in the closed triangle (Pick's theorem: I + B = 15*16/2 + 16 + ...).
+    inside = sum(1 for r in range(2, 18) for c in range(2, 18) if (r - 2) + (c - 2) <= 15)
+    assert m.sum() == inside - 3
+    two = np.zeros((20, 20), np.uint8)
+    two[1, 1] = two[5, 5] = ROAD
+    assert not hull_mask(two).any()
+
+
+def test_scan_to_bev_filters_view_and_masks() -> None:
+    calib = seq00_calib()
+    pts = np.array(
+        [
+            [10.0, 0.0, -1.7, 0.5],
+            [30.0, 8.0, -1.7, 0.5],
+            [30.0, -8.0, -1.7, 0.5],
+            [10.0, 20.0, -1.7, 0.5],  # inside the grid but outside the camera view
+            [20.0, 0.0, -0.8, 0.5],  # moving car already dropped (train 0)
+        ],
+        np.float32,
+    )
+    train = np.array([ROAD, TERRAIN, ROAD, BUILDING, 0], np.uint8)
+    bev = scan_to_bev(pts, train, calib, IMG)
+    assert isinstance(bev, Bev) and bev.grid == DEFAULT_GRID
+    r, c = DEFAULT_GRID.xy_to_cell(pts[:, 0], pts[:, 1])
+    assert bev.classes[r[0], c[0]] == ROAD and bev.classes[r[1], c[1]] == TERRAIN
+    assert bev.classes[r[3], c[3]] == 0 and bev.classes[r[4], c[4]] == 0
+    assert np.count_nonzero(bev.classes) == 3
+    assert bev.mask[r[4], c[4]]  # between the three observed cells
+    assert not bev.mask[r[3], c[3]]
+    assert not (bev.mask & bev.observed).any()
+    with pytest.raises(ValueError, match="scan has 5 points"):
+        scan_to_bev(pts, train[:4], calib, IMG)
+
+
+def test_voxels_to_bev_orientation_and_top_rule() -> None:
+    vox = np.zeros(VOXEL_SHAPE, np.uint16)
+    vox[3, 0, 5] = 50  # j = 0 (car's right edge) -> bottom row 255
+    vox[3, 255, 5] = 50  # j = 255 -> top row 0
+    vox[40, 100, 1] = 40  # road ...
+    vox[40, 100, 8] = 10  # ... with a car on it -> car
+    vox[60, 100, 1] = 40  # road under a crown at k = 20 (z 2.0..2.2, above the ceiling)
+    vox[60, 100, 20] = 70
+    vox[80, 100, 1] = 40  # road under a moving car -> road
+    vox[80, 100, 6] = 252
+    vox[90, 100, 3] = 52  # other-structure -> building (project rule)
+    bev = voxels_to_bev(vox, DEFAULT_GRID)
+    assert bev.dtype == np.uint8 and bev.shape == (256, 256)
+    assert bev[255, 3] == BUILDING and bev[0, 3] == BUILDING
+    assert bev[155, 40] == CAR and bev[155, 60] == ROAD and bev[155, 80] == ROAD
+    assert bev[155, 90] == BUILDING
+    assert np.count_nonzero(bev) == 6
+    invalid = np.zeros(VOXEL_SHAPE, bool)
+    invalid[40, 100, 8] = True
+    assert voxels_to_bev(vox, DEFAULT_GRID, invalid=invalid)[155, 40] == ROAD
+    coarse = voxels_to_bev(vox, DEFAULT_GRID.scaled(2))
+    assert coarse.shape == (128, 128) and coarse[127, 1] == BUILDING and coarse[77, 20] == CAR
+
+
+def test_voxels_to_bev_camera_view() -> None:
+    vox = np.zeros(VOXEL_SHAPE, np.uint16)
+    vox[50, 128, 1] = 40  # 10 m ahead on the ground: in view
+    vox[50, 5, 1] = 40  # 10 m ahead, 24.5 m right: out of view
+    bev = voxels_to_bev(vox, DEFAULT_GRID, calib=seq00_calib(), image_size=IMG)
+    assert np.argwhere(bev).tolist() == [[127, 50]]
+    with pytest.raises(ValueError, match="both calib and image_size"):
+        voxels_to_bev(vox, DEFAULT_GRID, calib=seq00_calib())
+    with pytest.raises(ValueError, match="shape"):
+        voxels_to_bev(np.zeros((256, 256, 16), np.uint16))
+
+
+def test_scan_and_voxel_rules_agree() -> None:
+    """Points at labelled voxel centres give the same BEV as the voxels themselves."""
+    rng = np.random.default_rng(3)
+    raw_ids = np.array([0, 10, 40, 48, 50, 70, 72, 252, 80])
+    vox = rng.choice(raw_ids, size=VOXEL_SHAPE, p=[0.9] + [0.0125] * 8).astype(np.uint16)
+    i, j, k = np.nonzero(vox)
+    centres = voxel_centres(i, j, k)
+    train = raw_to_train(vox[i, j, k])
+    cfg = BevConfig(min_range=0.0)
+    from_points = points_to_bev(centres, train, DEFAULT_GRID, cfg)
+    from_voxels = voxels_to_bev(vox, DEFAULT_GRID, config=cfg)
+    np.testing.assert_array_equal(from_points, from_voxels)
+    assert np.count_nonzero(from_voxels) > 10000
