@@ -7,7 +7,6 @@ A model is never left with random weights silently.
 
 from __future__ import annotations
 
-import pickle
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -48,7 +47,7 @@ def load_checkpoint(
     try:
         with torch.serialization.safe_globals(list(safe_globals)):
             return torch.load(p, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError) as e:
+    except Exception as e:  # corrupt files fail in many ways (pickle, struct, zip, EOF)
         raise ValueError(f"{p}: not a loadable weights-only checkpoint: {_reason(e)}") from None
 
 

@@ -49,7 +49,10 @@ def decode_bev(rgb: np.ndarray, tolerance: float = 30.0) -> tuple[np.ndarray, np
     h, w, _ = rgb.shape
     # Quantise through a colour LUT of unique pixels: paper PNGs have few distinct colours.
     flat = rgb.reshape(-1, 3).astype(np.int32)
-    uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+    # Pack each colour into one int: a 1-D unique is ~10x faster than np.unique(axis=0).
+    packed = (flat[:, 0] << 16) | (flat[:, 1] << 8) | flat[:, 2]
+    uniq_packed, inverse = np.unique(packed, return_inverse=True)
+    uniq = np.stack([uniq_packed >> 16, (uniq_packed >> 8) & 255, uniq_packed & 255], axis=1)
     d2 = ((uniq[:, None, :] - palette[None, :, :]) ** 2).sum(-1)
     best = d2.argmin(1)
     far = d2[np.arange(len(uniq)), best] > tolerance**2

@@ -34,15 +34,13 @@ SQRT2 = float(np.sqrt(2.0))
 ARITY = 4  # children per heap node
 
 # Heap key = f - TIE_EPS * g: among equal f the deeper node (larger g) goes first. Exact f ties
-# are everywhere on a grid, and without a tie-break that survives float rounding A* expands the
-# whole band of equal-cost cells. On the unit-cost grid every path cost is a + b*sqrt(2), and two
-# different such costs differ by far more than TIE_EPS * g (grids up to ~10^4 cells a side), so
-# the order between truly different f values, and hence optimality, is untouched.
+# are everywhere on a grid, and float rounding in g splits them at random (a plain (f, g) key
+# then expands the whole band of equal-cost cells on open ground). The bias can reorder only
+# nodes whose f differ by less than TIE_EPS * g. On the unit-cost grid every path cost is
+# a + b*sqrt(2), and two different such costs differ by far more than that (for grids up to ~10^4
+# cells a side), so costs there are exactly optimal. With cell costs, paths whose costs differ
+# by less than about TIE_EPS relative may swap: the cost is optimal to ~1e-9 relative.
 TIE_EPS = 1e-9
-# With cell costs the bias can, in principle, close a node with a cost a hair above optimal;
-# such a node is reopened when a path cheaper by more than this relative margin (well above float
-# rounding, well below any meaningful difference) reaches it, so results stay optimal.
-REOPEN_RTOL = 1e-12
 
 
 @njit(cache=True, inline="always")
@@ -141,7 +139,7 @@ def search(
             dc = d_col[k]
             v = u + dr * width + dc
             sv = state[v]
-            if sv == BLOCKED or (sv == CLOSED and not has_cost):
+            if sv >= CLOSED:  # closed or blocked (a consistent heuristic never reopens)
                 continue
             if k < 4:
                 step = 1.0
@@ -159,9 +157,7 @@ def search(
                     continue
                 i = pos[v]  # decrease-key: sift up from the node's current slot
             else:
-                if sv == CLOSED:
-                    continue
-                i = size  # new (or reopened) node: sift up from the end
+                i = size  # new node: sift up from the end
                 size += 1
             g[v] = ng
             parent[v] = u

@@ -21,9 +21,11 @@ Graph (shared with the replanning simulator and a later D* Lite):
 
 Heuristics: ``"octile"`` (default; the exact distance on an empty 8-connected grid, the tightest
 consistent one here), ``"euclidean"`` (the method's; looser, so more expansions) and
-``"zero"`` (plain Dijkstra, for comparisons). All give exactly optimal costs. Ties between
-equal f values go to the deeper node (larger g), then to heap order; neighbours are generated
-in a fixed order, so results are deterministic.
+``"zero"`` (plain Dijkstra, for comparisons). All give the optimal cost: exactly on the
+unit-cost grid, and with ``cell_cost`` to within about 1e-9 relative (the tie-break below may
+swap two paths whose costs differ by less than that). Among equal f values the deeper node
+(larger g) is expanded first, which on open ground expands little more than the path itself;
+neighbours are generated in a fixed order, so results are deterministic.
 """
 
 from __future__ import annotations

@@ -81,7 +81,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="Use the built-in synthetic street scene (maps input and nearest-fill, and its GT) "
         "instead of --gt/--map.",
     )
-    p.add_argument("--trials", type=int, default=50, help="Trials per start mode (default 50).")
+    p.add_argument(
+        "--trials", type=int, default=50, metavar="N", help="Trials per start mode (default 50)."
+    )
     p.add_argument(
         "--start",
         choices=["fixed", "random", "both"],
@@ -89,10 +91,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="Start mode: fixed (Gaussian around the sensor cell, middle of the left edge), "
         "random (uniform), or both (default).",
     )
-    p.add_argument("--seed", type=int, default=0, help="Seed for sampling trials (default 0).")
+    p.add_argument(
+        "--seed", type=int, default=0, metavar="S", help="Seed for sampling trials (default 0)."
+    )
     p.add_argument(
         "--sigma",
         type=float,
+        metavar="CELLS",
         default=10.0,
         help="Standard deviation of the fixed start around the sensor, in planning cells "
         "(default 10, the method's).",
@@ -100,6 +105,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--scale",
         type=float,
+        metavar="S",
         default=1.0,
         help="Pool the obstacle grids before planning: a fraction 1/k (0.25 = 25%% of the size, "
         "the method's) or an integer factor k; a coarse cell is occupied if any fine cell is "
@@ -113,12 +119,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--sensor-range",
         type=float,
+        metavar="CELLS",
         default=30.0,
         help="Sensor radius in planning cells (default 30, the method's).",
     )
     p.add_argument(
         "--sense-every",
         type=int,
+        metavar="N",
         default=2,
         help="Full 360-degree sense every N moves (default 2, as the authors' code; the 8 "
         "neighbours are sensed on every move).",
@@ -126,6 +134,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--step-budget",
         type=int,
+        metavar="MOVES",
         default=None,
         help="Moves before a trial counts as failed (default 20 x (rows + cols)).",
     )

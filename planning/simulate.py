@@ -341,8 +341,10 @@ def simulate(
     while pos != goal:
         if moves >= budget:
             return finish(Outcome.BUDGET, driven, replans, planned)
-        full = moves % config.sense_every == 0
-        flips = _sense_kernel(gt, belief, discovered, pos[0], pos[1], dr, dc, length, full)
+        flips = 0
+        if moves:  # step 0 was sensed before the first plan
+            full = moves % config.sense_every == 0
+            flips = _sense_kernel(gt, belief, discovered, pos[0], pos[1], dr, dc, length, full)
         # Only a free -> occupied flip can block the remaining path.
         if flips and _blocked(belief, pr[idx:], pc[idx:], config.corner_cutting):
             replans += 1

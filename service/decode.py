@@ -8,7 +8,7 @@ a multiple of 16 bytes, NaN points, a label count that does not match the scan).
 from __future__ import annotations
 
 import math
-from enum import Enum
+from enum import StrEnum
 
 import cv2
 import numpy as np
@@ -45,7 +45,7 @@ _SIGNATURES: tuple[tuple[bytes, str], ...] = (
 _SUPPORTED_IMAGES = ("png", "jpeg")
 
 
-class LabelsFormat(str, Enum):
+class LabelsFormat(StrEnum):
     """What a per-pixel labels image holds."""
 
     KITTI_RAW = "kitti_raw"  # grey 8/16-bit PNG of SemanticKITTI raw ids

@@ -14,7 +14,6 @@ from collections.abc import Callable
 import numpy as np
 
 from perception.grid import GridSpec
-from perception.io import Calib
 from perception.labels import cityscapes_to_train
 from service.plan import Models
 from service.settings import ServiceSettings
@@ -65,19 +64,16 @@ def load_segmenter(
     return segmenter, None
 
 
-def load_stereo() -> tuple[
-    Callable[[np.ndarray, np.ndarray, Calib], tuple[np.ndarray, np.ndarray]] | None, str | None
-]:
-    """SGBM disparity + back-projection as one function, or (None, why not)."""
+def load_stereo() -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray] | None, str | None]:
+    """The disparity function (left, right RGB -> (H, W) float32 px, NaN invalid): SGBM."""
     try:
-        from perception.stereo.sgbm import SgbmConfig, disparity_to_points, sgbm_disparity
+        from perception.stereo.sgbm import SgbmConfig, sgbm_disparity
     except ImportError as exc:
         return None, f"stereo matching unavailable: {exc}"
     config = SgbmConfig()
 
-    def stereo(left: np.ndarray, right: np.ndarray, calib: Calib) -> tuple[np.ndarray, np.ndarray]:
-        disparity = sgbm_disparity(left, right, config)
-        return disparity_to_points(disparity, calib)
+    def stereo(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        return sgbm_disparity(left, right, config)
 
     return stereo, None
 

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -28,6 +28,7 @@ from perception.bev import hull_mask, points_to_bev, scan_to_bev
 from perception.grid import GridSpec
 from perception.io import Calib
 from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
+from perception.stereo.points import disparity_to_points
 from planning.astar import astar
 from planning.grid import UnknownPolicy, obstacle_grid
 from service.errors import ServiceError
@@ -48,7 +49,7 @@ __all__ = [
 ]
 
 
-class UnknownMode(str, Enum):
+class UnknownMode(StrEnum):
     """How cells the sensor did not see are treated (module docstring)."""
 
     INPAINT = "inpaint"
@@ -109,14 +110,14 @@ class Models:
     inpainter: callable ``(classes, mask) -> result`` with ``.classes``, ``.obstacle_prob``,
         attributes ``name`` and ``version``.
     segmenter: callable ``rgb (H, W, 3) uint8 -> train ids (H, W) uint8``.
-    stereo: callable ``(left, right, calib) -> (xyz_velo (N, 3), pixel_index (N,))``.
+    stereo: callable ``(left, right) -> disparity (H, W) float32`` pixels, NaN invalid.
     """
 
     inpainter: Any | None = None
     inpainter_error: str | None = "not loaded"
     segmenter: Callable[[np.ndarray], np.ndarray] | None = None
     segmenter_error: str | None = "not loaded"
-    stereo: Callable[[np.ndarray, np.ndarray, Calib], tuple[np.ndarray, np.ndarray]] | None = None
+    stereo: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
     stereo_error: str | None = "not loaded"
 
 
@@ -224,10 +225,11 @@ def build_bev(
         models, inp.left, "left", timer
     )
     with timer("stereo"):
-        xyz, pixel_index = models.stereo(inp.left, inp.right, inp.calib)
+        disparity = models.stereo(inp.left, inp.right)
     with timer("bev"):
-        train = pixel.reshape(-1)[pixel_index]
-        classes = points_to_bev(xyz, train, grid)
+        # Unlabelled pixels (sky, ignored classes) give no points.
+        xyz, pixel_index = disparity_to_points(disparity, inp.calib, valid=pixel > 0)
+        classes = points_to_bev(xyz, pixel.reshape(-1)[pixel_index], grid)
         mask = hull_mask(classes)
     return classes, mask
 
@@ -306,8 +308,7 @@ def plan(
         classes = input_classes
         policy = UnknownPolicy(query.unknown.value)
         prob = OBSTACLE_TRAIN[classes].astype(np.float32)
-        if policy is UnknownPolicy.OCCUPIED:
-            prob[classes == 0] = 1.0
+        prob[classes == 0] = np.nan  # as the inpainter reports cells it leaves unknown
 
     with timer("plan"):
         occupied = obstacle_grid(classes, policy)

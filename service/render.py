@@ -22,6 +22,7 @@ _FREE = (255, 255, 255)
 _OBSTACLE = (40, 40, 40)
 _IMAGINED = (150, 70, 160)  # obstacles the model imagined in cells the sensor did not see
 _UNKNOWN = (200, 200, 200)
+_UNKNOWN_OCCUPIED = (120, 120, 120)
 _PATH = (230, 30, 30)
 _START = (0, 170, 0)
 _GOAL = (30, 80, 255)
@@ -38,7 +39,7 @@ def obstacle_image(out: PlanOutcome) -> np.ndarray:
     img[out.occupied & observed] = _OBSTACLE
     img[out.occupied & ~observed & ~unknown] = _IMAGINED
     if out.unknown.value == "occupied":
-        img[out.occupied & unknown] = (120, 120, 120)
+        img[out.occupied & unknown] = _UNKNOWN_OCCUPIED
     return img
 
 
@@ -56,7 +57,9 @@ def _draw_path(img: np.ndarray, out: PlanOutcome, scale: int) -> None:
         pts = np.array([_centre(c, scale) for c in out.path], np.int32).reshape(-1, 1, 2)
         cv2.polylines(img, [pts], False, _PATH, max(1, scale), cv2.LINE_AA)
     r = max(3, 2 * scale)
-    cv2.circle(img, _centre(out.start_cell, scale), r, _START, -1, cv2.LINE_AA)
+    sx, sy = _centre(out.start_cell, scale)
+    cv2.circle(img, (sx, sy), r + 1, (0, 0, 0), -1, cv2.LINE_AA)
+    cv2.circle(img, (sx, sy), r, _START, -1, cv2.LINE_AA)
     gx, gy = _centre(out.goal_cell, scale)
     cv2.drawMarker(img, (gx, gy), _GOAL, cv2.MARKER_TILTED_CROSS, 3 * r, max(2, scale), cv2.LINE_AA)
 
@@ -68,7 +71,9 @@ def _titled(img: np.ndarray, title: str) -> np.ndarray:
 
 
 def _legend(width: int, entries: list[tuple[tuple[int, int, int], str]]) -> np.ndarray:
-    sw, row_h, col_w = 14, 20, 150
+    sw, row_h = 14, 20
+    text_w = max(cv2.getTextSize(name, _FONT, 0.42, 1)[0][0] for _, name in entries)
+    col_w = sw + text_w + 20
     per_row = max(1, width // col_w)
     n_rows = -(-len(entries) // per_row)
     img = np.full((n_rows * row_h + 6, width, 3), _BG, np.uint8)
@@ -106,11 +111,14 @@ def render_panel(out: PlanOutcome, scale: int = 2) -> np.ndarray:
     entries: list[tuple[tuple[int, int, int], str]] = [
         (tuple(int(v) for v in TRAIN_RGB[c]), TRAIN_NAMES[c]) for c in present.tolist() if c
     ]
+    as_occupied = out.unknown.value == "occupied"
     entries += [
         ((255, 255, 255), "to inpaint"),
         ((100, 100, 100), "unknown"),
         (_OBSTACLE, "obstacle"),
         (_IMAGINED, "imagined obstacle"),
+        (_UNKNOWN_OCCUPIED if as_occupied else _UNKNOWN,
+         "unknown, planned as " + ("occupied" if as_occupied else "free")),
         (_PATH, "path"),
         (_START, "start"),
         (_GOAL, "goal"),

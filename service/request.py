@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -69,7 +69,7 @@ INCLUDE_CHOICES: tuple[str, ...] = ("semantic", "probability", "panel")
 DEFAULT_CALIB_NAME = "default: KITTI odometry seq 03 intrinsics, ideal velodyne->camera mount"
 
 
-class OutputFormat(str, Enum):
+class OutputFormat(StrEnum):
     JSON = "json"
     PNG = "png"
 

@@ -155,8 +155,9 @@ class PlanResponse(BaseModel):
     probability: EncodedArray | None = Field(
         default=None,
         description=(
-            "include=probability: float32 obstacle probability. From the inpainting model under "
-            "unknown=inpaint; otherwise 0/1 from the classes, unknown cells as the policy says."
+            "include=probability: float32 obstacle probability, NaN where still unknown. From "
+            "the inpainting model under unknown=inpaint (observed cells 0/1); otherwise 0/1 "
+            "from the classes."
         ),
     )
     panel_png: str | None = Field(

@@ -22,7 +22,7 @@ import torch
 
 from perception.inpainting.checkpoint import load_export
 from perception.inpainting.config import InpaintConfig
-from perception.inpainting.model import InpaintNet, OBSTACLE_CHANNELS
+from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet
 from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
 

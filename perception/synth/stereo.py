@@ -19,6 +19,7 @@ view: disparity ``fx * B / Z`` (float, 0 = no hit) and the raw class of the hit 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numba
 import numpy as np
@@ -180,9 +181,48 @@ def value_noise(points: np.ndarray, freq: float, seed: int = 0) -> np.ndarray:
     return _value_noise(p, float(freq), int(seed))
 
 
+_SRGB_LEVELS = 4096
+_SRGB_LUT = (np.linspace(0.0, 1.0, _SRGB_LEVELS) ** (1.0 / 2.2) * 255.0).astype(np.float32)
+
+
+@numba.njit(cache=True)
+def _lambert(normals, dirs, sun):  # noqa: ANN001, ANN202
+    """Flip face normals (M, 3) towards the viewer and return (normals, max(0, n.sun))."""
+    m = normals.shape[0]
+    out_n = np.empty((m, 3), dtype=np.float32)
+    lam = np.empty(m, dtype=np.float32)
+    for i in range(m):
+        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
+        if nx * dirs[i, 0] + ny * dirs[i, 1] + nz * dirs[i, 2] > 0:
+            nx, ny, nz = -nx, -ny, -nz
+        out_n[i, 0], out_n[i, 1], out_n[i, 2] = nx, ny, nz
+        lam[i] = max(0.0, nx * sun[0] + ny * sun[1] + nz * sun[2])
+    return out_n, lam
+
+
+@numba.njit(cache=True)
+def _shade(out, idx, albedo, tri, tex, lam, ambient, sun_k, contrast):  # noqa: ANN001, ANN202
+    """Write linear RGB of hit pixels: albedo x texture x (ambient + sun x lambert)."""
+    for m in range(idx.shape[0]):
+        t = albedo.dtype.type(1.0 - 0.5 * contrast + contrast * tex[m])
+        light = ambient + sun_k * lam[m]
+        for c in range(3):
+            out[idx[m], c] = albedo[tri[m], c] * t * light
+
+
 def _to_srgb8(linear: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    srgb = np.clip(linear, 0.0, 1.0) ** (1.0 / 2.2) * 255.0 + noise
+    """Linear RGB in [0, 1] -> 8-bit sRGB-like (gamma 2.2) plus additive noise in levels."""
+    q = np.clip(linear * (_SRGB_LEVELS - 1) + 0.5, 0, _SRGB_LEVELS - 1).astype(np.intp)
+    srgb = _SRGB_LUT[q]
+    srgb += noise
     return np.clip(np.rint(srgb), 0, 255).astype(np.uint8)
+
+
+@lru_cache(maxsize=4)
+def _pixel_rays_cached(cfg: StereoConfig) -> np.ndarray:
+    rays = pixel_rays_cam(cfg).astype(np.float32)
+    rays.setflags(write=False)
+    return rays
 
 
 def render_view(
@@ -196,46 +236,44 @@ def render_view(
     """Render camera ``cam`` (2 or 3) from the velodyne pose (4, 4) -> (RGB (H, W, 3) uint8,
     depth Z (H, W) float32 m with inf for sky, raw class (H, W) uint16 with 0 for sky)."""
     pose = np.asarray(velo_pose, dtype=np.float64)
-    tr_inv = np.linalg.inv(calib.Tr4)
-    cam_to_world = pose @ tr_inv
+    cam_to_world = pose @ np.linalg.inv(calib.Tr4)
     centre = cam_to_world[:3, :3] @ camera_centre_cam0(calib, cam) + cam_to_world[:3, 3]
-    d_world = pixel_rays_cam(cfg) @ cam_to_world[:3, :3].T
+    d_world = _pixel_rays_cached(cfg) @ cam_to_world[:3, :3].T.astype(np.float32)
     t_hit, prim, normals = scene.cast(centre, d_world)
     hit = prim >= 0
     h, w = cfg.height, cfg.width
     colour = np.empty((h * w, 3), dtype=np.float32)
 
     # sky: gradient on the elevation of the ray in the world frame
-    sky = ~hit
-    if sky.any():
+    sky = np.flatnonzero(~hit)
+    if len(sky):
         ds = d_world[sky]
         s = np.clip(ds[:, 2] / np.linalg.norm(ds, axis=1), 0.0, 1.0) ** 0.6
-        colour[sky] = (1 - s)[:, None] * np.asarray(cfg.sky_horizon) + s[:, None] * np.asarray(cfg.sky_zenith)
+        horizon = np.asarray(cfg.sky_horizon, dtype=np.float32)
+        zenith = np.asarray(cfg.sky_zenith, dtype=np.float32)
+        colour[sky] = horizon + s[:, None] * (zenith - horizon)
 
     idx = np.flatnonzero(hit)
     tri = prim[idx]
-    p_world = centre + d_world[idx] * t_hit[idx, None].astype(np.float64)
-    n = normals[idx].astype(np.float64)
-    facing = np.einsum("ij,ij->i", n, d_world[idx]) > 0
-    n[facing] *= -1.0  # shade the side the camera sees
-    tex = np.zeros(len(idx), dtype=np.float64)
+    p_world = centre + d_world[idx].astype(np.float64) * t_hit[idx, None]
+    tex = np.zeros(len(idx), dtype=np.float32)
     for k, (freq, amp) in enumerate(cfg.texture_octaves):
         tex += amp * value_noise(p_world, freq, cfg.texture_seed + k)
     tex /= max(sum(a for _, a in cfg.texture_octaves), 1e-9)
-    albedo = scene.tri_albedo[tri].astype(np.float64)
-    albedo = albedo * (1.0 - 0.5 * cfg.texture_contrast + cfg.texture_contrast * tex)[:, None]
-    sun = np.asarray(cfg.sun_dir, dtype=np.float64)
+    sun = np.asarray(cfg.sun_dir, dtype=np.float32)
     sun /= np.linalg.norm(sun)
-    lambert = np.clip(n @ sun, 0.0, None)
+    n, lam = _lambert(normals[idx], d_world[idx], sun)
     if cfg.shadows:
-        lit = lambert > 0
-        if lit.any():
+        lit = np.flatnonzero(lam > 0)
+        if len(lit):
             o = p_world[lit] + 0.02 * n[lit]
             shade = scene.occluded(o, np.broadcast_to(sun, o.shape), t_far=500.0)
-            lambert[np.flatnonzero(lit)[shade]] = 0.0
-    colour[idx] = albedo * (cfg.ambient + cfg.sun * lambert)[:, None]
+            lam[lit[shade]] = 0.0
+    _shade(colour, idx, scene.tri_albedo, tri, tex, lam, np.float32(cfg.ambient), np.float32(cfg.sun),
+           np.float32(cfg.texture_contrast))  # fmt: skip
 
-    rgb = _to_srgb8(colour, rng.normal(0.0, cfg.noise_sigma, colour.shape)).reshape(h, w, 3)
+    noise = rng.standard_normal(colour.shape, dtype=np.float32) * np.float32(cfg.noise_sigma)
+    rgb = _to_srgb8(colour, noise).reshape(h, w, 3)
     depth = np.full(h * w, np.inf, dtype=np.float32)
     depth[idx] = t_hit[idx]  # rays have z = 1 in the camera frame: the hit parameter is Z
     semantic = np.zeros(h * w, dtype=np.uint16)

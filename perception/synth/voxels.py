@@ -13,7 +13,8 @@ voxelizer: 2.5-70 m).
 * ``occluded``: the voxel's centre-to-current-sensor line passes through an occupied
   ``label`` voxel; occupied voxels count as occluded, as in the voxelizer.
 * ``invalid``: unoccupied and hidden in that way from the current sensor *and* from every
-  accumulated sensor position tested (every ``visibility_stride``-th scan of the window).
+  accumulated sensor position tested (a subset of the window's sensor positions, about
+  ``visibility_spacing_m`` apart along the trajectory).
 
 Visibility is approximate, by a spherical z-buffer per sensor position (documented in
 docs/DATA.md): every occupied voxel is splatted into an azimuth/elevation depth map at
@@ -45,6 +46,7 @@ __all__ = [
     "voxel_ground_truth",
     "sensor_voxel",
     "window_frames",
+    "spaced_subset",
 ]
 
 _RAW_IDS = np.array(sorted({c.raw for c in CLASSES}), dtype=np.uint16)
@@ -62,19 +64,21 @@ class VoxelGTConfig:
     scan_stride: int = 1  # use every k-th scan of the window (1 = all, like SemanticKITTI)
     scan_min_range_m: float = 2.5
     scan_max_range_m: float = 70.0
-    visibility_stride: int = 5  # test every k-th accumulated sensor position for .invalid
+    visibility_spacing_m: float = 10.0  # sensor positions tested for .invalid: ~this apart
     angle_res_deg: float = 0.1  # z-buffer bin size
     occluder_radius: float = 0.6  # voxels; angular footprint of an occupied voxel
     margin: float = 1.0  # voxels; an occluder must be this much nearer than the query
 
     def __post_init__(self) -> None:
-        for name in ("every", "scan_stride", "visibility_stride"):
+        for name in ("every", "scan_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"VoxelGTConfig.{name} must be >= 1")
         if not 0 <= self.scan_min_range_m < self.scan_max_range_m:
             raise ValueError("VoxelGTConfig: need 0 <= scan_min_range_m < scan_max_range_m")
-        if self.window_m < 0 or self.angle_res_deg <= 0 or self.occluder_radius <= 0:
-            raise ValueError("VoxelGTConfig: window_m, angle_res_deg, occluder_radius must be > 0")
+        if min(self.window_m, self.visibility_spacing_m) < 0:
+            raise ValueError("VoxelGTConfig: window_m and visibility_spacing_m must be >= 0")
+        if self.angle_res_deg <= 0 or self.occluder_radius <= 0:
+            raise ValueError("VoxelGTConfig: angle_res_deg and occluder_radius must be > 0")
 
 
 @dataclass(frozen=True)
@@ -101,11 +105,12 @@ class WorldScan:
 
 def to_world_scan(points: np.ndarray, labels: np.ndarray, velo_pose: np.ndarray, cfg: VoxelGTConfig) -> WorldScan:
     """(N, >=3) velodyne points + (N,) uint32 labels + (4, 4) pose -> ``WorldScan``."""
-    pts = np.asarray(points, dtype=np.float64)[:, :3]
-    r = np.linalg.norm(pts, axis=1)
-    keep = (r >= cfg.scan_min_range_m) & (r <= cfg.scan_max_range_m)
+    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float32)[:, :3])
+    r2 = np.einsum("ij,ij->i", pts, pts)
+    keep = (r2 >= np.float32(cfg.scan_min_range_m**2)) & (r2 <= np.float32(cfg.scan_max_range_m**2))
     pose = np.asarray(velo_pose, dtype=np.float64)
-    xyz = (pts[keep] @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32)
+    # float32 world coordinates: ~0.1 mm precision at 1 km, far below the 0.2 m voxels
+    xyz = pts[keep] @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
     cls = _RAW_TO_COMPACT[np.asarray(labels, dtype=np.uint32)[keep] & 0xFFFF]
     return WorldScan(xyz=xyz, cls=cls, pose=pose)
 
@@ -290,6 +295,18 @@ def visibility_masks(
     return occluded, invalid.reshape(VOXEL_SHAPE)
 
 
+def spaced_subset(positions: np.ndarray, spacing_m: float) -> list[int]:
+    """Indices into ``positions`` (N, 3) m, in order, each at least ``spacing_m`` from the
+    previously chosen one (the first is always chosen)."""
+    chosen: list[int] = []
+    last = None
+    for n, p in enumerate(np.asarray(positions, dtype=np.float64)):
+        if last is None or np.linalg.norm(p - last) >= spacing_m:
+            chosen.append(n)
+            last = p
+    return chosen
+
+
 def window_frames(positions: np.ndarray, frame: int, cfg: VoxelGTConfig) -> np.ndarray:
     """Frames (sorted int array) whose sensor lies within ``cfg.window_m`` of ``frame``'s,
     thinned to every ``scan_stride``-th (the frame itself always kept). ``positions`` (N, 3)."""
@@ -312,6 +329,8 @@ def voxel_ground_truth(
     label = accumulate_labels(scans, target_pose)
     target_pose = np.asarray(target_pose, dtype=np.float64)
     current = sensor_voxel(target_pose, target_pose)
-    others = [sensor_voxel(target_pose, s.pose) for s in scans[:: cfg.visibility_stride]]
+    positions = np.array([s.pose[:3, 3] for s in scans]).reshape(-1, 3)
+    chosen = spaced_subset(positions, cfg.visibility_spacing_m)
+    others = [sensor_voxel(target_pose, scans[c].pose) for c in chosen]
     occluded, invalid = visibility_masks(label, [current, *others], cfg)
     return VoxelGT(bin=scan_occupancy(current_points, cfg), label=label, invalid=invalid, occluded=occluded)

@@ -47,17 +47,16 @@ def test_summary_statistics_follow_the_method() -> None:
 def test_draw_paths_marks_discoveries_and_paths() -> None:
     belief = np.zeros((20, 30), bool)
     belief[5, 5] = True
-    res = TrialResult(
-        Outcome.REACHED, 3, 0, ((10, 2), (10, 3), (10, 4), (10, 5)), discovered=((15, 20),)
-    )
-    trials = TrialSet(StartMode.FIXED, 0, (20, 30), (Trial((10, 2), (10, 5)),))
+    path = tuple((10, c) for c in range(2, 13))
+    res = TrialResult(Outcome.REACHED, 10, 0, path, discovered=((15, 20),))
+    trials = TrialSet(StartMode.FIXED, 0, (20, 30), (Trial((10, 2), (10, 12)),))
     img = draw_paths(belief, [res], trials, min_size=300)
     k = 10  # 300 / 30
     assert img.shape == (200, 300, 3)
     assert tuple(img[5 * k + k // 2, 5 * k + 1]) == (60, 60, 60)  # belief obstacle
     assert tuple(img[15 * k + 1, 20 * k + 1]) == (220, 30, 30)  # discovered: red
     assert tuple(img[18 * k, 28 * k]) == (255, 255, 255)  # free
-    mid = img[10 * k + k // 2, int(3.5 * k)]
+    mid = img[10 * k + k // 2, int(7.5 * k)]
     assert mid[2] > 150 and mid[0] < 100  # the path: blue
 
 

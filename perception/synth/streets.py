@@ -1,0 +1,395 @@
+"""The street network: a jittered grid of nodes joined by straight or bowed streets, with
+dropped links (T-junctions, bends), cul-de-sac spurs, and the routes a car drives on it.
+
+Everything is in world metres (x east, y north). A street is an ``Edge`` whose centre line
+``pts`` runs from node ``a`` to node ``b``; its cross-section (outwards from the centre) is
+lanes, an optional parking strip per side, the curb, an optional verge and an optional
+sidewalk. Dead ends carry a turning bulb (``RoadNetwork.bulbs``) so a car can U-turn there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial import cKDTree
+
+__all__ = ["Edge", "RoadNetwork", "generate_network", "plan_route", "StreetStyle"]
+
+
+@dataclass(frozen=True)
+class StreetStyle:
+    """The street-network part of the world style (a view of ``WorldConfig``)."""
+
+    block_m: tuple[float, float] = (90.0, 140.0)
+    jitter_m: float = 8.0
+    drop_prob: float = 0.2
+    curve_prob: float = 0.3
+    curve_frac: float = 0.12
+    culdesac_prob: float = 0.15
+    culdesac_len_m: tuple[float, float] = (30.0, 60.0)
+    bulb_radius_m: tuple[float, float] = (10.5, 13.0)
+    lane_width_m: tuple[float, float] = (3.0, 3.6)
+    four_lane_prob: float = 0.1
+    parking_prob: float = 0.3
+    parking_width_m: float = 2.3
+    sidewalk_prob: float = 0.8
+    sidewalk_width_m: tuple[float, float] = (1.5, 3.0)
+    verge_prob: float = 0.4
+    verge_width_m: tuple[float, float] = (1.0, 3.5)
+    margin_m: float = 45.0
+
+
+@dataclass
+class Edge:
+    """One street. ``pts`` (M, 2) centre line from node ``a`` to node ``b`` (metres)."""
+
+    a: int
+    b: int
+    pts: np.ndarray
+    lanes: int
+    lane_w: float
+    parking: tuple[bool, bool]  # (left, right) of the a->b direction
+    sidewalk: tuple[float, float]  # width per side (0 = none)
+    verge: tuple[float, float]  # width per side (0 = none)
+    spur: bool = False
+
+    @property
+    def road_hw(self) -> float:
+        """Half width of the driving lanes (class road), metres."""
+        return 0.5 * self.lanes * self.lane_w
+
+    @property
+    def length(self) -> float:
+        d = np.diff(self.pts, axis=0)
+        return float(np.hypot(d[:, 0], d[:, 1]).sum())
+
+
+@dataclass
+class RoadNetwork:
+    nodes: np.ndarray  # (N, 2)
+    edges: list[Edge]
+    bulbs: dict[int, float] = field(default_factory=dict)  # dead-end node -> bulb radius
+
+    def incident(self, node: int) -> list[tuple[int, bool]]:
+        """(edge index, leaves the node in the edge's a->b direction) for every edge at node."""
+        out = []
+        for i, e in enumerate(self.edges):
+            if e.a == node:
+                out.append((i, True))
+            if e.b == node:
+                out.append((i, False))
+        return out
+
+    def degree(self, node: int) -> int:
+        return len(self.incident(node))
+
+    def clearance(self, node: int) -> float:
+        """Distance from a node at which lane paths end and the turn curve begins (metres)."""
+        inc = self.incident(node)
+        if not inc:
+            return 0.0
+        hw = max(self.edges[i].road_hw + 2.3 * any(self.edges[i].parking) for i, _ in inc)
+        if len(inc) <= 2:
+            return hw + 3.0
+        return hw + 5.0
+
+    def centerline_points(self, step: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+        """Points along every centre line and their edge index (for distance look-ups)."""
+        pts, ids = [], []
+        for i, e in enumerate(self.edges):
+            p = resample(e.pts, step)
+            pts.append(p)
+            ids.append(np.full(len(p), i))
+        return np.concatenate(pts), np.concatenate(ids)
+
+
+def resample(pts: np.ndarray, step: float) -> np.ndarray:
+    """Polyline (M, 2) -> points every ``step`` metres along it (ends included)."""
+    pts = np.asarray(pts, np.float64)
+    d = np.hypot(*np.diff(pts, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(d)])
+    if s[-1] <= 0:
+        return pts[:1].copy()
+    n = max(int(np.ceil(s[-1] / step)), 1)
+    t = np.linspace(0.0, s[-1], n + 1)
+    return np.column_stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])])
+
+
+def _bezier(p0, p1, p2, p3, n: int) -> np.ndarray:
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    return ((1 - t) ** 3) * p0 + 3 * ((1 - t) ** 2) * t * p1 + 3 * (1 - t) * t**2 * p2 + t**3 * p3
+
+
+def _bowed(a: np.ndarray, b: np.ndarray, bow: float) -> np.ndarray:
+    """Centre line from a to b bowed sideways by ``bow`` metres at its middle."""
+    d = b - a
+    length = float(np.hypot(*d))
+    n = max(int(length / 1.0), 2)
+    t = np.linspace(0.0, 1.0, n + 1)[:, None]
+    nrm = np.array([-d[1], d[0]]) / max(length, 1e-9)
+    return a + t * d + (4 * t * (1 - t)) * bow * nrm
+
+
+def _segments_cross(p: np.ndarray, q: np.ndarray, tol: float) -> bool:
+    """Do two polylines come closer than ``tol`` anywhere (ignoring shared end points)?"""
+    tree = cKDTree(resample(q, 1.0))
+    d, _ = tree.query(resample(p, 1.0))
+    return bool(np.any(d < tol))
+
+
+def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float) -> RoadNetwork:
+    """A jittered, rotated grid of streets inside ``size_m`` less the margin, with some links
+    dropped (keeping the network connected), some bowed, plus cul-de-sac spurs."""
+    lo, hi = style.margin_m, size_m - style.margin_m
+    span = hi - lo
+    bx = rng.uniform(*style.block_m)
+    by = rng.uniform(*style.block_m) * rng.uniform(0.6, 1.0)
+    theta = rng.uniform(0, np.pi / 2)
+    c, s = np.cos(theta), np.sin(theta)
+    centre = np.array([size_m / 2, size_m / 2])
+    reach = span * 0.75
+    gi = np.arange(-np.ceil(reach / bx), np.ceil(reach / bx) + 1)
+    gj = np.arange(-np.ceil(reach / by), np.ceil(reach / by) + 1)
+    phase = rng.uniform(0, 1, 2) * (bx, by)
+    grid: dict[tuple[int, int], int] = {}
+    nodes: list[np.ndarray] = []
+    for i in gi:
+        for j in gj:
+            local = np.array([i * bx + phase[0], j * by + phase[1]])
+            local += rng.uniform(-style.jitter_m, style.jitter_m, 2)
+            p = centre + np.array([c * local[0] - s * local[1], s * local[0] + c * local[1]])
+            if lo <= p[0] <= hi and lo <= p[1] <= hi:
+                grid[(int(i), int(j))] = len(nodes)
+                nodes.append(p)
+    node_arr = np.array(nodes)
+    links = []
+    for (i, j), k in grid.items():
+        for di, dj in ((1, 0), (0, 1)):
+            m = grid.get((i + di, j + dj))
+            if m is not None:
+                links.append((k, m))
+    # Drop links at random while the network stays connected and no node is left alone.
+    order = rng.permutation(len(links))
+    alive = np.ones(len(links), bool)
+    n_drop = int(style.drop_prob * len(links))
+    dropped = 0
+    for li in order:
+        if dropped >= n_drop:
+            break
+        alive[li] = False
+        if not _connected(len(node_arr), [links[k] for k in np.flatnonzero(alive)]):
+            alive[li] = True
+            continue
+        dropped += 1
+    links = [links[k] for k in np.flatnonzero(alive)]
+    # Remove nodes that now have no link (isolated corners), re-index.
+    used = sorted({k for lk in links for k in lk})
+    remap = {k: n for n, k in enumerate(used)}
+    node_arr = node_arr[used]
+    links = [(remap[a], remap[b]) for a, b in links]
+
+    edges: list[Edge] = []
+    for a, b in links:
+        pa, pb = node_arr[a], node_arr[b]
+        bow = 0.0
+        if rng.random() < style.curve_prob:
+            bow = rng.uniform(-1, 1) * style.curve_frac * float(np.hypot(*(pb - pa)))
+        pts = _bowed(pa, pb, bow)
+        if bow and any(_segments_cross(pts[3:-3], e.pts, 12.0) for e in edges):
+            pts = _bowed(pa, pb, 0.0)
+        edges.append(_street(a, b, pts, style, rng))
+    net = RoadNetwork(node_arr, edges)
+    _add_culdesacs(net, style, rng, lo, hi)
+    # Every dead end gets a turning bulb.
+    for k in range(len(net.nodes)):
+        if net.degree(k) == 1 and k not in net.bulbs:
+            net.bulbs[k] = float(rng.uniform(*style.bulb_radius_m))
+    return net
+
+
+def _street(a: int, b: int, pts: np.ndarray, style: StreetStyle, rng: np.random.Generator,
+            spur: bool = False) -> Edge:  # fmt: skip
+    lanes = 4 if (not spur and rng.random() < style.four_lane_prob) else 2
+    lane_w = float(rng.uniform(*style.lane_width_m))
+    park = rng.random() < style.parking_prob
+    parking = (bool(park and rng.random() < 0.8), bool(park))
+    has_sw = rng.random() < style.sidewalk_prob
+    sw = float(rng.uniform(*style.sidewalk_width_m)) if has_sw else 0.0
+    sidewalk = (sw, sw) if (not has_sw or rng.random() < 0.85) else (sw, 0.0)
+    vg = float(rng.uniform(*style.verge_width_m)) if rng.random() < style.verge_prob else 0.0
+    return Edge(a, b, pts, lanes, lane_w, parking, sidewalk, (vg, vg), spur)
+
+
+def _connected(n: int, links: list[tuple[int, int]]) -> bool:
+    parent = list(range(n))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    used = set()
+    for a, b in links:
+        parent[find(a)] = find(b)
+        used.update((a, b))
+    if not used:
+        return False
+    roots = {find(k) for k in used}
+    return len(roots) == 1 and len(used) == n
+
+
+def _add_culdesacs(net: RoadNetwork, style: StreetStyle, rng: np.random.Generator, lo: float,
+                   hi: float) -> None:  # fmt: skip
+    """Short dead-end spurs off the middle of some streets, into the block beside them."""
+    base_edges = list(net.edges)
+    for e in base_edges:
+        if e.length < 70 or rng.random() >= style.culdesac_prob:
+            continue
+        t = rng.uniform(0.35, 0.65)
+        pts = resample(e.pts, 1.0)
+        k = int(t * (len(pts) - 1))
+        p = pts[k]
+        d = pts[min(k + 1, len(pts) - 1)] - pts[max(k - 1, 0)]
+        d /= max(np.hypot(*d), 1e-9)
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        ang = rng.uniform(-0.35, 0.35)
+        n0 = side * np.array([-d[1], d[0]])
+        ca, sa = np.cos(ang), np.sin(ang)
+        nd = np.array([ca * n0[0] - sa * n0[1], sa * n0[0] + ca * n0[1]])
+        length = rng.uniform(*style.culdesac_len_m)
+        bulb = float(rng.uniform(*style.bulb_radius_m))
+        end = p + nd * length
+        if not (lo + bulb <= end[0] <= hi - bulb and lo + bulb <= end[1] <= hi - bulb):
+            continue
+        spur_pts = _bowed(p, end, rng.uniform(-0.1, 0.1) * length)
+        # Keep well away from every other street (the bulb and both sidewalks must fit).
+        body = resample(spur_pts, 1.0)[int(e.road_hw + 12):]
+        if len(body) < 5:
+            continue
+        cl, _ = net.centerline_points(1.0)
+        dist, _ = cKDTree(cl).query(body)
+        if np.any(dist < 22.0) or cKDTree(cl).query(end)[0] < bulb + 22.0:
+            continue
+        # Split the host edge at p so the spur starts at a real (T) node.
+        ia = len(net.nodes)
+        ib = ia + 1
+        net.nodes = np.vstack([net.nodes, p[None], end[None]])
+        host_idx = net.edges.index(e)
+        first, second = pts[: k + 1], pts[k:]
+        e1 = Edge(e.a, ia, first, e.lanes, e.lane_w, e.parking, e.sidewalk, e.verge, e.spur)
+        e2 = Edge(ia, e.b, second, e.lanes, e.lane_w, e.parking, e.sidewalk, e.verge, e.spur)
+        net.edges[host_idx] = e1
+        net.edges.append(e2)
+        net.edges.append(_street(ia, ib, spur_pts, style, rng, spur=True))
+        net.bulbs[ib] = bulb
+
+
+# ---------------------------------------------------------------------------------------------
+# Driving
+
+
+def _lane(net: RoadNetwork, ei: int, forward: bool) -> np.ndarray:
+    """Right-hand lane centre of edge ``ei`` travelled a->b (forward) or b->a, dense (0.5 m)."""
+    e = net.edges[ei]
+    p = resample(e.pts if forward else e.pts[::-1], 0.5)
+    d = np.gradient(p, axis=0)
+    d /= np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
+    right = np.column_stack([d[:, 1], -d[:, 0]])
+    return p + right * (0.5 * e.lane_w + (0.1 if e.lanes >= 4 else 0.0))
+
+
+def _trim(p: np.ndarray, start: float, end: float) -> np.ndarray:
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+    keep = (s >= start) & (s <= s[-1] - end)
+    out = p[keep]
+    return out if len(out) >= 2 else p[len(p) // 2 : len(p) // 2 + 2]
+
+
+def _tangent(p: np.ndarray, at_end: bool) -> np.ndarray:
+    d = (p[-1] - p[-3]) if at_end else (p[2] - p[0])
+    return d / max(np.hypot(*d), 1e-9)
+
+
+def _uturn(net: RoadNetwork, ei: int, forward: bool, node: int) -> tuple[np.ndarray, float]:
+    """Path around the bulb at dead-end ``node``; returns (points, lane length to cut)."""
+    e = net.edges[ei]
+    rb = net.bulbs[node]
+    o = 0.5 * e.lane_w
+    r = max(rb - 3.6, o + 1.0)
+    lane = _lane(net, ei, forward)
+    d = _tangent(lane, at_end=True)
+    left = np.array([-d[1], d[0]])
+    c = net.nodes[node]
+    ls = rb + 8.0
+    a = c - d * ls - left * o
+    p = c - left * r
+    q = c + left * r
+    b = c - d * ls + left * o
+    k = 0.45 * ls
+    s_in = _bezier(a, a + d * k, p - d * k, p, 40)
+    ang = np.linspace(-np.pi / 2, np.pi / 2, 60)
+    arc = c + np.outer(np.cos(ang), d) * r + np.outer(np.sin(ang), left) * r
+    s_out = _bezier(q, q - d * k, b + d * k, b, 40)
+    return np.concatenate([s_in, arc[1:-1], s_out]), ls
+
+
+def plan_route(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> np.ndarray:
+    """A smooth drive (dense polyline, ~0.25 m spacing, metres) of at least ``length_m``
+    through the network: right-hand lanes, Bezier turns at junctions, U-turns in bulbs."""
+    cand = [i for i, e in enumerate(net.edges) if e.length > 30]
+    ei = int(rng.choice(cand if cand else np.arange(len(net.edges))))
+    forward = bool(rng.random() < 0.5)
+    pieces: list[np.ndarray] = []
+    total = 0.0
+    start_cut = float(rng.uniform(0.2, 0.6) * net.edges[ei].length)
+    recent: list[int] = []
+    while total < length_m + 20.0:
+        e = net.edges[ei]
+        n_from, n_to = (e.a, e.b) if forward else (e.b, e.a)
+        lane = _lane(net, ei, forward)
+        c_end = net.clearance(n_to)
+        dead = n_to in net.bulbs
+        if dead:
+            turn, ls = _uturn(net, ei, forward, n_to)
+            c_end = ls + net.edges[ei].lane_w * 0  # lane ends where the U-turn starts
+        seg = _trim(lane, start_cut, c_end)
+        pieces.append(seg)
+        if dead:
+            pieces.append(turn)
+            nxt, nfwd = ei, not forward
+            start_cut = ls
+        else:
+            options = [(i, f) for i, f in net.incident(n_to) if i != ei]
+            if not options:
+                options = [(ei, not forward)]
+            tin = _tangent(seg, at_end=True)
+            weights = []
+            for i, f in options:
+                lo = _lane(net, i, f)
+                tout = _tangent(lo, at_end=False)
+                w = 1.0 + 1.5 * max(float(np.dot(tin, tout)), 0.0)
+                if i in recent:
+                    w *= 0.2
+                if net.edges[i].b in net.bulbs or net.edges[i].a in net.bulbs:
+                    w *= 0.6
+                weights.append(w)
+            wts = np.array(weights)
+            nxt, nfwd = options[int(rng.choice(len(options), p=wts / wts.sum()))]
+            start_cut = net.clearance(n_to)
+            nxt_lane = _trim(_lane(net, nxt, nfwd), start_cut, 0.0)
+            p0, p3 = seg[-1], nxt_lane[0]
+            t0, t3 = tin, _tangent(nxt_lane, at_end=False)
+            k = 0.5 * float(np.hypot(*(p3 - p0)))
+            pieces.append(_bezier(p0, p0 + t0 * k, p3 - t3 * k, p3, 30)[1:-1])
+        total += sum(float(np.hypot(*np.diff(pp, axis=0).T).sum()) for pp in pieces[-2:])
+        recent = (recent + [ei])[-6:]
+        ei, forward = nxt, nfwd
+    path = np.concatenate(pieces)
+    # Drop repeated points, resample evenly and smooth: kinks where pieces meet disappear.
+    keep = np.concatenate([[True], np.hypot(*np.diff(path, axis=0).T) > 1e-6])
+    path = resample(path[keep], 0.25)
+    path = np.column_stack([gaussian_filter1d(path[:, i], 3.0, mode="nearest") for i in (0, 1)])
+    return path
