@@ -55,7 +55,8 @@ def _heuristic(kind: int, scale: float, dr: int, dc: int) -> float:
     return scale * np.sqrt(float(ar * ar + ac * ac))
 
 
-@njit(cache=True)
+# nogil: the service may plan from several worker threads at once.
+@njit(cache=True, nogil=True)
 def search(
     state: np.ndarray,
     cost: np.ndarray,

@@ -10,7 +10,8 @@ Graph (shared with the replanning simulator and a later D* Lite):
   passes the two orthogonal neighbours ``(r + dr, c)`` and ``(r, c + dc)``.
   ``corner_cutting=True`` (the published method's behaviour) allows the move whenever the
   target cell is free, even when both of those cells are occupied. ``corner_cutting=False``
-  forbids it when either of them is occupied (so a path never touches an obstacle corner).
+  forbids it when either of them is occupied (so a diagonal step never clips an obstacle's
+  corner).
   Cells outside the grid count as occupied.
 - Move cost: without ``cell_cost``, the move's length. With ``cell_cost`` (float, shape of the
   grid, every value finite and >= 1), a move from u to v costs

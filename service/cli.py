@@ -23,6 +23,9 @@ class CliError(Exception):
 SUBCOMMAND_MODULES: tuple[str, ...] = (
     "planning.cli",  # eval-planning
     "perception.cli",  # dataset
+    "service.cli_commands",  # serve, client
+    "perception.synth.cli",  # synth
+    "perception.inpainting.cli",  # train, eval-inpaint, inpaint
 )
 
 

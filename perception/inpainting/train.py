@@ -321,7 +321,7 @@ def train(
     t_start = time.monotonic()
     last_save = t_start
     model.train()
-    stopped = False
+    stopped = run.max_steps is not None and step >= run.max_steps
     n_batches = -(-len(train_set) // cfg.batch)
     while epoch < cfg.epochs and not stopped:
         sampler = EpochBatchSampler(len(train_set), cfg.batch, cfg.seed, epoch, batch_in_epoch)
@@ -372,9 +372,9 @@ def train(
             step += 1
             batch_in_epoch += 1
             for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v)
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
             sums["n"] = sums.get("n", 0.0) + 1.0
-            bar.set_postfix(loss=f"{float(total):.3f}")
+            bar.set_postfix(loss=f"{float(total.detach()):.3f}")
             if run.max_steps is not None and step >= run.max_steps:
                 stopped = True
                 break

@@ -42,6 +42,11 @@ def pair() -> tuple[np.ndarray, np.ndarray]:
     return left, np.roll(left, -3, axis=1)
 
 
+@pytest.fixture(scope="module")
+def ref_disp(model, pair) -> np.ndarray:
+    return psmnet_disparity(model, *pair)
+
+
 def _save_upstream(model: PSMNet, path, monkeypatch, with_counter: bool = True) -> None:
     """As the released files: {'state_dict': module.-prefixed, ...}, legacy serialisation,
     storages tagged as CUDA tensors (as saved from a GPU)."""
@@ -77,7 +82,8 @@ def test_key_layout_and_size():
     assert not any("disp" in k for k in sd)  # the regression's disparity ramp is not a weight
 
 
-def test_upstream_checkpoint_loads_with_identical_output(model, pair, tmp_path, monkeypatch):
+def test_upstream_checkpoint_loads_with_identical_output(model, pair, ref_disp, tmp_path,
+                                                         monkeypatch):
     path = tmp_path / "pretrained_model_KITTI2015.tar"
     _save_upstream(model, path, monkeypatch)
     # The file really is CUDA-tagged: without map_location it cannot load on this machine.
@@ -90,10 +96,9 @@ def test_upstream_checkpoint_loads_with_identical_output(model, pair, tmp_path, 
     for k, v in model.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
     left, right = pair
-    ref = psmnet_disparity(model, left, right)
     out = psmnet_disparity(loaded, left, right)
     assert out.shape == left.shape[:2] and out.dtype == np.float32
-    np.testing.assert_array_equal(out, ref)
+    np.testing.assert_array_equal(out, ref_disp)
     assert np.all((out >= 0) & (out <= MAXDISP - 1))
 
 
@@ -105,14 +110,11 @@ def test_checkpoint_without_batch_counters_loads(model, tmp_path, monkeypatch):
     assert torch.equal(loaded.state_dict()[w], model.state_dict()[w])
 
 
-def test_align_corners_changes_the_output(model, pair):
+def test_align_corners_changes_the_output(model, pair, ref_disp):
     other = PSMNet(MAXDISP, align_corners=False)
     other.load_state_dict(model.state_dict())
     other.eval()
-    left, right = pair
-    a = psmnet_disparity(model, left, right)
-    b = psmnet_disparity(other, left, right)
-    assert np.abs(a - b).max() > 1e-3
+    assert np.abs(psmnet_disparity(other, *pair) - ref_disp).max() > 1e-3
 
 
 def test_padding_top_and_right(pair):

@@ -1,0 +1,250 @@
+"""``imagine train``, ``imagine eval-inpaint`` and ``imagine inpaint``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _sequences(values: list[str]) -> tuple[str, ...]:
+    out = []
+    for v in values:
+        for part in v.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if not part.isdigit():
+                raise ValueError(f"sequence {part!r} is not a number")
+            out.append(f"{int(part):02d}")
+    return tuple(out)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    _register_train(subparsers)
+    _register_eval(subparsers)
+    _register_inpaint(subparsers)
+
+
+def _register_train(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train the inpainting network on BEV pairs (resumable)",
+        description="Train the DeepFill v1 style semantic inpainting network on DIR/XX/*.npz "
+        "pairs. Writes RUN_DIR/checkpoint.pt, RUN_DIR/inpaint.pt (best export) and log.csv.",
+    )
+    p.add_argument("--data", required=True, help="pair directory (DIR/XX/NNNNNN.npz)")
+    p.add_argument("--out", required=True, help="run directory for checkpoints and logs")
+    p.add_argument("--epochs", type=_positive_int, default=20, help="epochs in all (default 20)")
+    p.add_argument("--batch", type=_positive_int, default=8, help="batch size (default 8)")
+    p.add_argument(
+        "--size", type=_positive_int, default=128,
+        help="working grid rows; the pairs are majority-pooled to it (default 128: 256 -> 128)",
+    )
+    p.add_argument("--resume", action="store_true", help="continue RUN_DIR/checkpoint.pt exactly")
+    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
+    p.add_argument("--seed", type=int, default=0, help="seed of init, data order and masks")
+    p.add_argument(
+        "--checkpoint-minutes", type=float, default=10.0,
+        help="write a checkpoint at least this often, in minutes (default 10)",
+    )
+    p.add_argument(
+        "--max-steps", type=_positive_int, default=None,
+        help="stop (with a checkpoint) after this many optimiser steps in all",
+    )
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    p.add_argument("--threads", type=_positive_int, default=None, help="torch threads (default: torch's)")
+    p.add_argument(
+        "--val-sequences", nargs="+", default=["10"],
+        help="validation sequences, held out from training (default 10)",
+    )
+    p.add_argument("--val-max", type=int, default=200, help="validation pairs at most (default 200)")
+    p.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (default 2e-4)")
+    p.add_argument("--width", type=_positive_int, default=32, help="base width (default 32)")
+    p.add_argument(
+        "--refine-width", type=_positive_int, default=None,
+        help="base width of the refinement network (default: --width)",
+    )
+    p.add_argument("--no-attention", action="store_true", help="drop the contextual attention")
+    p.add_argument(
+        "--target", choices=("auto", "world", "voxel"), default="auto",
+        help="training truth: target_world when present (auto), always it (world), or target",
+    )
+    p.add_argument("--known-weight", type=float, default=0.1, help="loss weight on known cells")
+    p.add_argument(
+        "--obstacle-weight", type=float, default=0.0,
+        help="weight of an extra obstacle-vs-free BCE term on hole cells (default 0)",
+    )
+    p.add_argument("--adversarial", action="store_true", help="add the WGAN-GP global+local loss")
+    p.add_argument("--adv-weight", type=float, default=0.01, help="adversarial loss weight")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from perception.inpainting.config import InpaintConfig
+    from perception.inpainting.train import RunOptions, TrainConfig, train
+
+    model = InpaintConfig(
+        width=args.width, refine_width=args.refine_width, attention=not args.no_attention
+    )
+    cfg = TrainConfig(
+        epochs=args.epochs, batch=args.batch, size=args.size, lr=args.lr, seed=args.seed,
+        val_sequences=_sequences(args.val_sequences), val_max=args.val_max, target=args.target,
+        known_weight=args.known_weight, obstacle_weight=args.obstacle_weight,
+        adversarial=args.adversarial, adv_weight=args.adv_weight, model=model,
+    )  # fmt: skip
+    if args.workers < 0:
+        raise ValueError(f"--workers must be >= 0, got {args.workers}")
+    run = RunOptions(
+        device=args.device, workers=args.workers, checkpoint_minutes=args.checkpoint_minutes,
+        max_steps=args.max_steps, threads=args.threads, progress=not args.no_progress,
+    )  # fmt: skip
+    result = train(args.data, args.out, cfg, run, resume=args.resume)
+    last = result["rows"][-1] if result["rows"] else {}
+    print(
+        f"trained to step {result['step']} (epoch {result['epoch']}); last val mIoU "
+        f"{last.get('val_miou')}; run directory {args.out}"
+    )
+    return 0
+
+
+def _register_eval(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "eval-inpaint",
+        help="score the inpainting network against simple fills",
+        description="mIoU inside the inpaint mask (the method's metric), per-class IoU, mIoU over "
+        "all cells with truth and obstacle-vs-free scores, for the network and the nearest-label, "
+        "majority-class and unknown-as-free fills on the same cells.",
+    )
+    p.add_argument("--data", required=True, help="pair directory (DIR/XX/NNNNNN.npz)")
+    p.add_argument(
+        "--weights", default=None, help="inpainting weights (default weights/inpaint.pt)"
+    )
+    p.add_argument("--sequences", nargs="+", default=["10"], help="sequences (default 10)")
+    p.add_argument("--out", default=None, help="write results.json, results.md, examples.png here")
+    p.add_argument(
+        "--target", choices=("auto", "world", "voxel"), default="voxel",
+        help="ground truth: the voxel target (default, the method's), target_world, or auto",
+    )
+    p.add_argument("--examples", type=int, default=6, help="example rows in examples.png")
+    p.add_argument("--max-pairs", type=int, default=0, help="evaluate at most this many (0: all)")
+    p.add_argument("--baselines-only", action="store_true", help="skip the network")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from perception.inpainting.data import find_pairs
+    from perception.inpainting.evaluate import (
+        default_fills,
+        evaluate_pairs,
+        results_markdown,
+        write_results,
+    )
+
+    files = find_pairs(args.data, _sequences(args.sequences))
+    if not files:
+        raise ValueError(f"{args.data}: no pairs in sequences {' '.join(args.sequences)}")
+    if args.max_pairs > 0 and len(files) > args.max_pairs:
+        idx = np.linspace(0, len(files) - 1, args.max_pairs).round().astype(int)
+        files = [files[i] for i in np.unique(idx)]
+    ours = None
+    info: dict[str, str] = {}
+    if not args.baselines_only:
+        from perception.inpainting.infer import Inpainter
+
+        inp = (
+            Inpainter.load(args.weights, args.device, args.threads)
+            if args.weights
+            else Inpainter.default(args.device, args.threads)
+        )
+        info = {"name": inp.name, "version": inp.version, "weights": str(args.weights or "default")}
+
+        def ours(c: np.ndarray, m: np.ndarray) -> np.ndarray:
+            return inp(c, m).classes
+
+    results, rows = evaluate_pairs(
+        files, default_fills(ours), args.target, args.examples, progress=not args.no_progress
+    )
+    results["model"] = info
+    results["sequences"] = list(_sequences(args.sequences))
+    print(results_markdown(results))
+    if args.out:
+        write_results(args.out, results, rows)
+        print(f"wrote {Path(args.out) / 'results.json'}")
+    return 0
+
+
+def _register_inpaint(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "inpaint",
+        help="complete a method-style BEV colour PNG",
+        description="Read a BEV colour PNG (class colours, white = to inpaint, grey = outside the "
+        "hull), complete it with the network and write the completed map as a colour PNG.",
+    )
+    p.add_argument("--input", required=True, help="input PNG")
+    p.add_argument("--out", required=True, help="output PNG of the completed map")
+    p.add_argument("--weights", default=None, help="inpainting weights (default weights/inpaint.pt)")
+    p.add_argument(
+        "--prob", default=None,
+        help="also write the obstacle probability as a PNG (inferno colours, grey outside hull)",
+    )
+    p.add_argument(
+        "--pool", type=_positive_int, default=None,
+        help="pooling factor to the network's resolution (default: the weights', 2 for 0.2 m)",
+    )
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
+    p.set_defaults(func=_run_inpaint)
+
+
+def obstacle_png(prob: np.ndarray) -> np.ndarray:
+    """(H, W) float in [0, 1] (NaN = unknown) -> RGB (inferno colour map, grey for NaN)."""
+    from perception.labels import UNKNOWN_RGB
+
+    p = np.nan_to_num(prob, nan=0.0)
+    grey = np.clip(np.round(p * 255), 0, 255).astype(np.uint8)
+    rgb = cv2.applyColorMap(grey, cv2.COLORMAP_INFERNO)[:, :, ::-1].copy()
+    rgb[np.isnan(prob)] = UNKNOWN_RGB
+    return rgb
+
+
+def _run_inpaint(args: argparse.Namespace) -> int:
+    from perception.inpainting.infer import Inpainter
+    from perception.render import read_bev_png, render_bev, write_png
+
+    if not Path(args.input).is_file():
+        raise FileNotFoundError(f"{args.input}: input PNG not found")
+    classes, mask = read_bev_png(args.input)
+    inp = (
+        Inpainter.load(args.weights, args.device, args.threads)
+        if args.weights
+        else Inpainter.default(args.device, args.threads)
+    )
+    res = inp(classes, mask, pool_factor=args.pool)
+    write_png(args.out, render_bev(res.classes))
+    if args.prob:
+        write_png(args.prob, obstacle_png(res.obstacle_prob))
+    summary = {
+        "cells_filled": int((mask & (classes == 0)).sum()),
+        "model": inp.name,
+        "version": inp.version,
+        "out": str(args.out),
+    }
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,77 @@
+"""``imagine synth``: write a synthetic SemanticKITTI-format data set (see docs/DATA.md)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from perception.synth.writer import PRESET_NAMES, SynthConfig, generate, parse_sequences
+
+__all__ = ["register", "run_synth"]
+
+_DEFAULT = SynthConfig()
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "synth",
+        help="generate a synthetic data set in the SemanticKITTI layout",
+        description=(
+            "Generate procedural urban worlds, drive a simulated HDL-64E lidar and KITTI-like "
+            "stereo rig through them and write DIR/sequences/XX in the SemanticKITTI layout "
+            "(scans, labels, voxels, images, calib, poses, times) plus the world-truth BEV. "
+            "Resumable: finished frames are skipped. Deterministic for --seed."
+        ),
+    )
+    p.add_argument("--out", required=True, type=Path, help="data set root; sequences go to OUT/sequences/XX")
+    p.add_argument(
+        "--sequences", default="00-10",
+        help="sequence numbers, e.g. 00-10 (default) or 0,3,5-7; 00-09 train, 10 is the test sequence",
+    )  # fmt: skip
+    p.add_argument(
+        "--frames-per-sequence", type=int, default=_DEFAULT.frames_per_sequence,
+        help=f"frames (10 Hz scans) per sequence; a voxel frame every 5th (default {_DEFAULT.frames_per_sequence})",
+    )  # fmt: skip
+    p.add_argument(
+        "--preset", default=_DEFAULT.preset, choices=[*PRESET_NAMES, "mixed"],
+        help="world style; mixed (default) cycles downtown, suburb, residential over the "
+        "sequences and makes 10 a suburb",
+    )  # fmt: skip
+    p.add_argument("--seed", type=int, default=_DEFAULT.seed, help="random seed (default 0); same seed, same data")
+    p.add_argument(
+        "--stereo", action=argparse.BooleanOptionalAction, default=_DEFAULT.stereo,
+        help="render the stereo pair, disparity and semantic image on voxel frames (default on)",
+    )  # fmt: skip
+    p.add_argument(
+        "--azimuth-steps", type=int, default=_DEFAULT.lidar.azimuth_steps,
+        help=f"lidar firings per laser per turn (default {_DEFAULT.lidar.azimuth_steps}; the HDL-64E has ~2048)",
+    )  # fmt: skip
+    p.add_argument("--jobs", type=int, default=1, help="sequences generated in parallel, one process each (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_synth)
+
+
+def run_synth(args: argparse.Namespace) -> int:
+    seqs = parse_sequences(args.sequences)
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.azimuth_steps < 16:
+        raise ValueError(f"--azimuth-steps must be >= 16, got {args.azimuth_steps}")
+    if args.out.exists() and not args.out.is_dir():
+        raise NotADirectoryError(f"--out {args.out} exists and is not a folder")
+    cfg = SynthConfig(
+        frames_per_sequence=args.frames_per_sequence,
+        preset=args.preset,
+        seed=args.seed,
+        stereo=args.stereo,
+        lidar=dataclasses.replace(_DEFAULT.lidar, azimuth_steps=args.azimuth_steps),
+    )
+    reports = generate(args.out, cfg, seqs, jobs=args.jobs, show_progress=not args.quiet)
+    for r in reports:
+        print(
+            f"sequence {r.sequence:02d} ({r.preset}): {r.frames} frames; written this run: "
+            f"{r.scans_written} scans, {r.voxel_frames_written} voxel frames, "
+            f"{r.stereo_written} stereo pairs, {r.bev_written} truth BEVs ({r.seconds:.0f} s)"
+        )
+    return 0

@@ -1,0 +1,445 @@
+"""Write synthetic sequences in the SemanticKITTI layout, resumably and deterministically.
+
+Per sequence ``DIR/sequences/XX/``:
+
+* ``velodyne/NNNNNN.bin``, ``labels/NNNNNN.label``: every frame (10 Hz);
+* ``voxels/NNNNNN.{bin,label,invalid,occluded}``: every ``voxel.every``-th frame;
+* ``image_2/``, ``image_3/`` (PNG RGB), and the extensions ``disparity/`` (uint16 PNG,
+  ``round(d * 256)``, 0 = invalid: the KITTI stereo convention) and ``semantic_2/`` (uint16 PNG
+  raw ids of the left view, 0 = sky): on voxel frames only by default (``stereo_every_frame``);
+* ``bev_truth/NNNNNN.npz`` (key ``classes``: (H, W) uint8 train ids on ``bev_grid``, the
+  complete world truth) and ``bev_truth/NNNNNN.png`` (preview): on voxel frames;
+* ``calib.txt``, ``poses.txt`` (cam0 poses relative to frame 0), ``times.txt``, and
+  ``synth.json`` (the settings that made the sequence; a resumed run must match them).
+
+Determinism: sequence ``s`` of seed ``S`` draws its world from ``SeedSequence([S, s, 0])``,
+its drive from ``[S, s, 3]`` and frame ``f``'s sensor noise from ``[S, s, 1, f]`` (lidar) and
+``[S, s, 2, f]`` (cameras), so a frame's content does not depend on which frames were written
+before: a resumed run rewrites exactly what an uninterrupted one would have.
+
+Resumability: every file is written atomically; a frame's group of files (scan, voxels,
+stereo, world-truth BEV) is skipped when all of its files exist. Voxel ground truth needs the
+scans of its window: those are read back from disk when already written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+from perception.atomic import atomic_save_npz, atomic_write_bytes, atomic_write_text
+from perception.grid import DEFAULT_GRID, GridSpec
+from perception.io import (
+    cam_poses_from_velo,
+    read_labels,
+    read_scan,
+    write_calib,
+    write_image,
+    write_labels,
+    write_poses,
+    write_scan,
+    write_times,
+    write_voxel_bits,
+    write_voxel_labels,
+)
+from perception.render import render_bev, write_png
+from perception.synth.lidar import LidarConfig, MeshLike, MeshScene, ray_directions, simulate_scan
+from perception.synth.stereo import StereoConfig, disparity_to_png16, kitti_calib, render_stereo
+from perception.synth.voxels import VoxelGTConfig, WorldScan, to_world_scan, voxel_ground_truth, window_frames
+
+__all__ = [
+    "PRESET_NAMES",
+    "MIXED_CYCLE",
+    "TEST_SEQUENCE_PRESET",
+    "SynthConfig",
+    "SequenceReport",
+    "WorldLike",
+    "preset_for_sequence",
+    "sequence_rng",
+    "sequence_world_seed",
+    "default_world",
+    "generate_sequence",
+    "generate",
+    "parse_sequences",
+    "frame_name",
+]
+
+PRESET_NAMES: tuple[str, ...] = ("suburb", "downtown", "residential")
+# "mixed": training sequences cycle through the presets; sequence 10 (the held-out test
+# sequence, suburban and green in the real data) is always a suburb.
+MIXED_CYCLE: tuple[str, ...] = ("downtown", "suburb", "residential")
+TEST_SEQUENCE = 10
+TEST_SEQUENCE_PRESET = "suburb"
+
+_STREAM_WORLD, _STREAM_LIDAR, _STREAM_CAMERA, _STREAM_DRIVE = 0, 1, 2, 3
+FORMAT_VERSION = 1
+
+
+class WorldLike(Protocol):
+    """What the writer needs from a world (``perception.synth.world.World`` has it)."""
+
+    mesh: MeshLike
+
+    def drive(self, n_frames: int, rng: np.random.Generator, speed_mps: float = ..., dt: float = ...) -> np.ndarray: ...
+
+    def truth_bev(self, velo_pose: np.ndarray, grid: GridSpec) -> np.ndarray: ...
+
+
+MakeWorld = Callable[[str, int, float], WorldLike]
+
+
+def default_world(preset: str, seed: int, size_m: float) -> WorldLike:
+    """The procedural world of ``perception.synth.world`` for a preset name."""
+    from perception.synth.world import World
+
+    return World.generate(preset, seed, size_m=size_m)
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Everything that decides a generated data set (sizes in frames, metres, seconds)."""
+
+    frames_per_sequence: int = 1000
+    preset: str = "mixed"
+    seed: int = 0
+    stereo: bool = True
+    stereo_every_frame: bool = False  # False: stereo pairs on voxel frames only
+    speed_mps: tuple[float, float] = (6.0, 10.0)  # each sequence draws its speed from this range
+    world_size_m: float = 0.0  # 0: sized from the drive length (see world_size_for)
+    dt: float = 0.1
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    camera: StereoConfig = field(default_factory=StereoConfig)
+    voxel: VoxelGTConfig = field(default_factory=VoxelGTConfig)
+    bev_grid: GridSpec = DEFAULT_GRID
+
+    def __post_init__(self) -> None:
+        if self.frames_per_sequence < 1:
+            raise ValueError(f"frames_per_sequence must be >= 1, got {self.frames_per_sequence}")
+        if self.preset != "mixed" and self.preset not in PRESET_NAMES:
+            raise ValueError(f"preset must be one of {', '.join(PRESET_NAMES)} or mixed, got {self.preset!r}")
+        lo, hi = self.speed_mps
+        if not 0 < lo <= hi:
+            raise ValueError(f"speed_mps must be a range 0 < lo <= hi, got {self.speed_mps}")
+        if self.world_size_m < 0 or self.dt <= 0:
+            raise ValueError("world_size_m must be >= 0 and dt > 0")
+
+    def world_size_for(self) -> float:
+        """World side (m): given, or ~ a third of the longest drive (the route winds around
+        blocks), at least 300 m, rounded up to 50 m."""
+        if self.world_size_m > 0:
+            return float(self.world_size_m)
+        length = self.frames_per_sequence * self.dt * self.speed_mps[1]
+        return float(max(300.0, 50.0 * math.ceil(length / 3.0 / 50.0)))
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["bev_grid"] = self.bev_grid.to_dict()
+        return json.loads(json.dumps(d))  # tuples -> lists, as they read back from JSON
+
+
+@dataclass(frozen=True)
+class SequenceReport:
+    """What one run did to one sequence (counts of groups written this run, seconds)."""
+
+    sequence: int
+    preset: str
+    frames: int
+    scans_written: int
+    voxel_frames_written: int
+    stereo_written: int
+    bev_written: int
+    seconds: float
+
+
+def frame_name(frame: int) -> str:
+    return f"{frame:06d}"
+
+
+def preset_for_sequence(seq: int, preset: str) -> str:
+    """Preset of sequence ``seq``: ``preset`` itself, or for ``mixed`` the cycle
+    downtown, suburb, residential over 00, 01, 02, ... with sequence 10 a suburb."""
+    if preset != "mixed":
+        return preset
+    if seq == TEST_SEQUENCE:
+        return TEST_SEQUENCE_PRESET
+    return MIXED_CYCLE[seq % len(MIXED_CYCLE)]
+
+
+def sequence_rng(seed: int, seq: int, stream: int, frame: int | None = None) -> np.random.Generator:
+    """The generator of one stream of one sequence (and frame), from ``SeedSequence``."""
+    key = [int(seed), int(seq), int(stream)] + ([] if frame is None else [int(frame)])
+    return np.random.default_rng(np.random.SeedSequence(key))
+
+
+def sequence_world_seed(seed: int, seq: int) -> int:
+    return int(np.random.SeedSequence([int(seed), int(seq), _STREAM_WORLD]).generate_state(1)[0])
+
+
+def _write_png16(path: Path, arr: np.ndarray) -> None:
+    """uint16 (H, W) -> 16-bit grey PNG, atomically."""
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(arr, dtype=np.uint16))
+    if not ok:
+        raise ValueError(f"could not encode 16-bit PNG for {path}")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+class _Paths:
+    def __init__(self, seq_dir: Path) -> None:
+        self.root = seq_dir
+
+    def scan(self, f: int) -> list[Path]:
+        n = frame_name(f)
+        return [self.root / "velodyne" / f"{n}.bin", self.root / "labels" / f"{n}.label"]
+
+    def voxels(self, f: int) -> list[Path]:
+        n = frame_name(f)
+        return [self.root / "voxels" / f"{n}.{e}" for e in ("bin", "label", "invalid", "occluded")]
+
+    def stereo(self, f: int) -> list[Path]:
+        n = frame_name(f)
+        return [self.root / d / f"{n}.png" for d in ("image_2", "image_3", "disparity", "semantic_2")]
+
+    def bev(self, f: int) -> list[Path]:
+        n = frame_name(f)
+        return [self.root / "bev_truth" / f"{n}.npz", self.root / "bev_truth" / f"{n}.png"]
+
+
+def _done(paths: Iterable[Path]) -> bool:
+    return all(p.is_file() for p in paths)
+
+
+def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError:
+            raise ValueError(f"{path}: not valid JSON; delete it or use another --out") from None
+        if old != manifest:
+            diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
+            raise ValueError(
+                f"{path}: this sequence was generated with other settings ({', '.join(diff)}); "
+                "use the same options or another --out"
+            )
+    else:
+        atomic_write_text(path, json.dumps(manifest, indent=2) + "\n")
+
+
+def generate_sequence(
+    out: str | Path,
+    seq: int,
+    cfg: SynthConfig,
+    make_world: MakeWorld = default_world,
+    progress: Callable[[int], None] | None = None,
+    nthreads: int = 0,
+) -> SequenceReport:
+    """Write (or complete) sequence ``seq`` under ``out/sequences/XX``. ``progress(n)`` is
+    called as frames finish; ``nthreads`` bounds the ray caster's threads (0 = all)."""
+    t0 = time.perf_counter()
+    seq_dir = Path(out) / "sequences" / f"{seq:02d}"
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    paths = _Paths(seq_dir)
+    preset = preset_for_sequence(seq, cfg.preset)
+    n = cfg.frames_per_sequence
+    drive_rng = sequence_rng(cfg.seed, seq, _STREAM_DRIVE)
+    speed = float(drive_rng.uniform(*cfg.speed_mps))
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "sequence": seq,
+        "preset": preset,
+        "speed_mps": speed,
+        "world_size_m": cfg.world_size_for(),
+        "config": cfg.to_json(),
+    }
+    _check_manifest(seq_dir / "synth.json", manifest)
+
+    world = make_world(preset, sequence_world_seed(cfg.seed, seq), cfg.world_size_for())
+    poses = np.asarray(world.drive(n, drive_rng, speed_mps=speed, dt=cfg.dt), dtype=np.float64)
+    if poses.shape != (n, 4, 4):
+        raise ValueError(f"world.drive returned poses of shape {poses.shape}, expected {(n, 4, 4)}")
+    calib = kitti_calib(cfg.camera)
+    write_calib(seq_dir / "calib.txt", calib)
+    write_poses(seq_dir / "poses.txt", cam_poses_from_velo(np.linalg.inv(poses[0]) @ poses, calib))
+    write_times(seq_dir / "times.txt", np.arange(n) * cfg.dt)
+
+    vcfg = cfg.voxel
+    voxel_frames = range(0, n, vcfg.every)
+    stereo_frames = set(range(n) if cfg.stereo_every_frame else voxel_frames) if cfg.stereo else set()
+    pending_vox = [v for v in voxel_frames if not _done(paths.voxels(v))]
+    positions = poses[:, :3, 3]
+    windows = {v: window_frames(positions, v, vcfg) for v in pending_vox}
+    needed_by: dict[int, set[int]] = {}
+    for v, frames in windows.items():
+        for f in frames:
+            needed_by.setdefault(int(f), set()).add(v)
+    ready_at: dict[int, list[int]] = {}
+    for v, frames in windows.items():
+        ready_at.setdefault(int(frames.max()), []).append(v)
+
+    scene: MeshScene | None = None
+    directions: np.ndarray | None = None
+    cache: dict[int, WorldScan] = {}
+    current: dict[int, np.ndarray] = {}
+    counts = {"scan": 0, "vox": 0, "stereo": 0, "bev": 0}
+
+    def get_scene() -> MeshScene:
+        nonlocal scene
+        if scene is None:
+            scene = MeshScene(world.mesh, nthreads=nthreads)
+        return scene
+
+    for f in range(n):
+        scan_paths = paths.scan(f)
+        if not _done(scan_paths) or f in needed_by:
+            if _done(scan_paths):
+                points = read_scan(scan_paths[0])
+                labels = read_labels(scan_paths[1], len(points))
+            else:
+                if directions is None:
+                    directions = ray_directions(cfg.lidar)
+                scan = simulate_scan(get_scene(), poses[f], cfg.lidar, sequence_rng(cfg.seed, seq, _STREAM_LIDAR, f), directions)
+                points, labels = scan.points, scan.labels
+                write_scan(scan_paths[0], points)
+                write_labels(scan_paths[1], labels)
+                counts["scan"] += 1
+            if f in needed_by:
+                cache[f] = to_world_scan(points, labels, poses[f], vcfg)
+                if f in windows:
+                    current[f] = points
+
+        if f in stereo_frames and not _done(paths.stereo(f)):
+            frame = render_stereo(get_scene(), poses[f], cfg.camera, sequence_rng(cfg.seed, seq, _STREAM_CAMERA, f), calib)
+            left, right, disp, sem = paths.stereo(f)
+            write_image(left, frame.left)
+            write_image(right, frame.right)
+            _write_png16(disp, disparity_to_png16(frame.disparity))
+            _write_png16(sem, frame.semantic)
+            counts["stereo"] += 1
+
+        if f % vcfg.every == 0 and not _done(paths.bev(f)):
+            classes = np.asarray(world.truth_bev(poses[f], cfg.bev_grid), dtype=np.uint8)
+            npz, png = paths.bev(f)
+            atomic_save_npz(npz, classes=classes)
+            write_png(png, render_bev(classes))
+            counts["bev"] += 1
+
+        for v in ready_at.get(f, []):
+            gt = voxel_ground_truth(current.pop(v), poses[v], [cache[int(j)] for j in windows[v]], vcfg)
+            vbin, vlabel, vinvalid, voccluded = paths.voxels(v)
+            write_voxel_bits(vbin, gt.bin)
+            write_voxel_labels(vlabel, gt.label)
+            write_voxel_bits(vinvalid, gt.invalid)
+            write_voxel_bits(voccluded, gt.occluded)
+            counts["vox"] += 1
+            for j in windows[v]:
+                users = needed_by[int(j)]
+                users.discard(v)
+                if not users:
+                    cache.pop(int(j), None)
+        if progress is not None:
+            progress(1)
+
+    return SequenceReport(
+        sequence=seq,
+        preset=preset,
+        frames=n,
+        scans_written=counts["scan"],
+        voxel_frames_written=counts["vox"],
+        stereo_written=counts["stereo"],
+        bev_written=counts["bev"],
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def parse_sequences(text: str) -> list[int]:
+    """``"00-10"``, ``"3"``, ``"0,2,5-7"`` -> sorted unique sequence numbers (0..99)."""
+    out: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        lo, _, hi = part.partition("-")
+        try:
+            a, b = int(lo), int(hi) if hi else int(lo)
+        except ValueError:
+            raise ValueError(f"--sequences: {part!r} is not a number or range like 00-10") from None
+        if not 0 <= a <= b <= 99:
+            raise ValueError(f"--sequences: {part!r} must be a range within 00-99")
+        out.update(range(a, b + 1))
+    if not out:
+        raise ValueError("--sequences: no sequence given")
+    return sorted(out)
+
+
+def _worker(out: str, seq: int, cfg: SynthConfig, make_world: MakeWorld, q: Any, nthreads: int) -> SequenceReport:
+    return generate_sequence(out, seq, cfg, make_world, progress=q.put, nthreads=nthreads)
+
+
+def generate(
+    out: str | Path,
+    cfg: SynthConfig,
+    sequences: Iterable[int],
+    jobs: int = 1,
+    make_world: MakeWorld = default_world,
+    show_progress: bool = True,
+) -> list[SequenceReport]:
+    """Generate ``sequences`` under ``out`` with ``jobs`` processes (one sequence each at a
+    time), one tqdm bar over all frames. Returns the reports in sequence order."""
+    from tqdm import tqdm
+
+    seqs = list(sequences)
+    if jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    total = len(seqs) * cfg.frames_per_sequence
+    bar = tqdm(total=total, unit="frame", desc="synth", disable=not show_progress)
+    try:
+        if jobs == 1 or len(seqs) == 1:
+            reports = [generate_sequence(out, s, cfg, make_world, progress=bar.update) for s in seqs]
+        else:
+            reports = _generate_parallel(str(out), cfg, seqs, jobs, make_world, bar)
+    finally:
+        bar.close()
+    return sorted(reports, key=lambda r: r.sequence)
+
+
+def _generate_parallel(out: str, cfg: SynthConfig, seqs: list[int], jobs: int, make_world: MakeWorld, bar: Any) -> list[SequenceReport]:
+    ctx = mp.get_context("spawn")  # open3d and numba threads do not survive fork reliably
+    nthreads = max(1, (os.cpu_count() or 1) // jobs)
+    with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=min(jobs, len(seqs)), mp_context=ctx) as pool:
+        q = manager.Queue()
+        futures = [pool.submit(_worker, out, s, cfg, make_world, q, nthreads) for s in seqs]
+        while not all(fu.done() for fu in futures):
+            try:
+                bar.update(q.get(timeout=0.2))
+            except queue_mod.Empty:
+                pass
+        while not q.empty():
+            bar.update(q.get())
+        return [fu.result() for fu in futures]
+
+
+def config_with(cfg: SynthConfig, **changes: Any) -> SynthConfig:
+    """``dataclasses.replace`` for the nested configs too: keys like ``lidar__azimuth_steps``."""
+    nested: dict[str, dict[str, Any]] = {}
+    flat: dict[str, Any] = {}
+    for k, v in changes.items():
+        if "__" in k:
+            outer, inner = k.split("__", 1)
+            nested.setdefault(outer, {})[inner] = v
+        else:
+            flat[k] = v
+    for outer, inner in nested.items():
+        flat[outer] = dataclasses.replace(getattr(cfg, outer), **inner)
+    return dataclasses.replace(cfg, **flat)

@@ -1,0 +1,180 @@
+"""``imagine serve`` (the HTTP service under uvicorn) and ``imagine client`` (the batch client)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from service.cli import CliError
+
+__all__ = ["register"]
+
+
+def _positive(kind: type, minimum: float):  # noqa: ANN202 - argparse type factory
+    def parse(text: str):  # noqa: ANN202
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {text}")
+        return value
+
+    return parse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    serve = sub.add_parser(
+        "serve",
+        help="run the HTTP service (POST /plan, /healthz, /readyz, /version, /docs)",
+        description="Start the FastAPI service under uvicorn. Models load once at start-up.",
+    )
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    serve.add_argument("--port", type=_positive(int, 1), default=8000, help="TCP port (8000)")
+    serve.add_argument(
+        "--workers",
+        type=_positive(int, 1),
+        default=1,
+        help="plans computed at the same time, in a thread pool (default 1); scale out "
+        "with more replicas behind a load balancer",
+    )
+    serve.add_argument(
+        "--queue",
+        type=_positive(int, 0),
+        default=8,
+        help="requests that may wait for a worker; beyond that the service answers 503 with "
+        "Retry-After (default 8)",
+    )
+    serve.add_argument(
+        "--weights",
+        type=Path,
+        default=None,
+        help="inpainting checkpoint (default weights/inpaint.pt; if that is absent the "
+        "service runs and refuses unknown=inpaint with 503)",
+    )
+    serve.add_argument(
+        "--seg-weights",
+        type=Path,
+        default=None,
+        help="DeepLabv3+ checkpoint for images sent without labels (default: none)",
+    )
+    serve.add_argument(
+        "--seg-backbone",
+        choices=("mobilenet", "resnet101"),
+        default="mobilenet",
+        help="backbone of --seg-weights (mobilenet)",
+    )
+    serve.add_argument(
+        "--seg-classes",
+        choices=("cityscapes", "kitti"),
+        default="cityscapes",
+        help="classes --seg-weights predicts: 19 Cityscapes or 20 SemanticKITTI ids",
+    )
+    serve.add_argument("--device", default="cpu", help="torch device (cpu)")
+    serve.add_argument(
+        "--torch-threads",
+        type=_positive(int, 1),
+        default=None,
+        help="torch.set_num_threads at start-up (default: torch's choice)",
+    )
+    serve.add_argument(
+        "--max-upload-mb",
+        type=_positive(float, 0.001),
+        default=20.0,
+        help="size limit per uploaded file in MB; larger files get 413 (20)",
+    )
+    serve.add_argument(
+        "--log-level",
+        choices=("critical", "error", "warning", "info", "debug"),
+        default="info",
+        help="uvicorn log level (info)",
+    )
+    serve.set_defaults(func=run_serve)
+
+    client = sub.add_parser(
+        "client",
+        help="post every stereo pair or scan of a folder to a running service",
+        description=(
+            "Batch client: posts each frame (KITTI image_2/ + image_3/, velodyne/ + labels/, "
+            "or flat NAME_left.png/NAME_right.png, NAME.bin/NAME.label), writes NAME.json and "
+            "NAME.png atomically, skips finished frames, retries 503, writes index.html."
+        ),
+    )
+    client.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
+    client.add_argument("--pairs", type=Path, required=True, help="folder of frames to post")
+    client.add_argument("--out", type=Path, required=True, help="output folder")
+    client.add_argument(
+        "--concurrency", type=_positive(int, 1), default=4, help="requests in flight (4)"
+    )
+    client.add_argument(
+        "--input",
+        choices=("auto", "stereo", "lidar"),
+        default="auto",
+        help="which frames to send from a folder that holds both (auto: stereo first)",
+    )
+    client.add_argument(
+        "--goal", default="30,0", help="goal 'x,y' in metres, velodyne frame (30,0: 30 m ahead)"
+    )
+    client.add_argument("--start", default=None, help="start 'x,y' in metres (default: sensor)")
+    client.add_argument(
+        "--unknown",
+        choices=("inpaint", "free", "occupied"),
+        default="inpaint",
+        help="unknown-space policy (inpaint)",
+    )
+    client.add_argument(
+        "--retries", type=_positive(int, 0), default=6, help="retries on 503 / connection errors"
+    )
+    client.add_argument(
+        "--timeout", type=_positive(float, 0.1), default=120.0, help="seconds per request (120)"
+    )
+    client.set_defaults(func=run_client_cmd)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import ServiceSettings
+
+    for flag, path in (("--weights", args.weights), ("--seg-weights", args.seg_weights)):
+        if path is not None and not path.is_file():
+            raise CliError(f"{flag} {path}: no such file")
+    settings = ServiceSettings(
+        weights=args.weights,
+        require_weights=args.weights is not None,
+        seg_weights=args.seg_weights,
+        seg_backbone=args.seg_backbone,
+        seg_classes=args.seg_classes,
+        device=args.device,
+        workers=args.workers,
+        queue=args.queue,
+        max_upload_mb=args.max_upload_mb,
+        torch_threads=args.torch_threads,
+    )
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    return 0
+
+
+def run_client_cmd(args: argparse.Namespace) -> int:
+    from service.client import ClientConfig, find_frames, run_client
+
+    frames = find_frames(args.pairs, args.input)
+    cfg = ClientConfig(
+        url=args.url,
+        goal=args.goal,
+        start=args.start,
+        unknown=args.unknown,
+        concurrency=args.concurrency,
+        retries=args.retries,
+        timeout_s=args.timeout,
+    )
+    results = run_client(frames, cfg, args.out)
+    failed = [r for r in results if not r.ok]
+    done = len(results) - len(failed)
+    skipped = sum(r.skipped for r in results)
+    print(
+        f"{done}/{len(results)} frames done ({skipped} skipped as already done), "
+        f"report: {args.out / 'index.html'}"
+    )
+    return 1 if failed else 0
