@@ -96,13 +96,12 @@ def main() -> int:
     rows.append(("disparity_to_points", f"{med:.1f}", f"{best:.1f}", f"{n} points <= 35 m"))
 
     torch.manual_seed(0)
-    seg = build_deeplabv3plus("mobilenet", 19, 16).to(dev).eval()
-    med, best = timed(lambda: segment(seg, left), max(1, args.runs // 2))
+    mnv2 = build_deeplabv3plus("mobilenet", 19, 16).to(dev).eval()
+    med, best = timed(lambda: segment(mnv2, left), max(1, args.runs // 2))
     rows.append(("DeepLabv3+ MobileNetV2 OS16", f"{med:.0f}", f"{best:.0f}", "19 classes"))
-    seg = build_deeplabv3plus("resnet101", 19, 16).to(dev).eval()
-    med, best = timed(lambda: segment(seg, left), 1)
+    r101 = build_deeplabv3plus("resnet101", 19, 16).to(dev).eval()
+    med, best = timed(lambda: segment(r101, left), 1)
     rows.append(("DeepLabv3+ ResNet-101 OS16", f"{med:.0f}", f"{best:.0f}", "1 run"))
-    del seg
 
     if not args.skip_psmnet:
         net = PSMNet(192, align_corners=True).to(dev).eval()

@@ -118,7 +118,7 @@ class UploadLimit:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        reason = f"request body over {self.limit / MB:.0f} MB"
+        reason = f"request body over the {self.limit / MB:.1f} MB limit for a whole request"
         for name, value in scope.get("headers", []):
             if name == b"content-length":
                 try:
@@ -129,31 +129,32 @@ class UploadLimit:
                     await error_response(413, None, reason)(scope, receive, send)
                     return
         seen = 0
-        started = False
+        started = refused = False
 
         async def limited_receive() -> Message:
-            nonlocal seen
+            nonlocal seen, refused
+            if refused:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.limit:
-                    raise _TooLarge
+                    # Answer now and tell the app the client went away: it stops reading,
+                    # and whatever it still tries to send is dropped below.
+                    refused = True
+                    if not started:
+                        await error_response(413, None, reason)(scope, receive, send)
+                    return {"type": "http.disconnect"}
             return message
 
-        async def tracking_send(message: Message) -> None:
+        async def guarded_send(message: Message) -> None:
             nonlocal started
+            if refused:
+                return
             started = started or message["type"] == "http.response.start"
             await send(message)
 
-        try:
-            await self.app(scope, limited_receive, tracking_send)
-        except _TooLarge:
-            if not started:
-                await error_response(413, None, reason)(scope, receive, send)
-
-
-class _TooLarge(Exception):
-    pass
+        await self.app(scope, limited_receive, guarded_send)
 
 
 def _require_multipart(request: Request) -> None:
@@ -303,7 +304,6 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
             for k, v in zip(FILE_FIELDS, (left, right, labels, calib, scan, bev), strict=True)
             if v is not None
         }
-        kind = input_kind(set(given))
         limit = settings.max_upload_bytes
         files: dict[str, Upload] = {}
         for name, up in given.items():
@@ -313,7 +313,9 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
             if len(data) > limit:
                 raise ServiceError(413, name, f"{len(data)} bytes is over the {limit} byte limit")
             files[name] = Upload(name, data, up.content_type)
-            check_media(files[name], kind)
+        kind = input_kind(set(files))
+        for up in files.values():
+            check_media(up, kind)
         query = PlanQuery(
             goal=parse_xy(goal, "goal"),
             start=parse_xy(start, "start") if start not in (None, "") else None,

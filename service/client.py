@@ -198,10 +198,17 @@ async def _post_frame(
     return result
 
 
-async def _run(frames: list[Frame], cfg: ClientConfig, out: Path) -> list[FrameResult]:
+async def _run(
+    frames: list[Frame],
+    cfg: ClientConfig,
+    out: Path,
+    transport: httpx.AsyncBaseTransport | None,
+) -> list[FrameResult]:
     sem = asyncio.Semaphore(cfg.concurrency)
     limits = httpx.Limits(max_connections=cfg.concurrency)
-    async with httpx.AsyncClient(timeout=cfg.timeout_s, limits=limits) as client:
+    async with httpx.AsyncClient(
+        timeout=cfg.timeout_s, limits=limits, transport=transport
+    ) as client:
 
         async def one(frame: Frame) -> FrameResult:
             async with sem:
@@ -220,9 +227,14 @@ async def _run(frames: list[Frame], cfg: ClientConfig, out: Path) -> list[FrameR
 
 
 def run_client(
-    frames: list[Frame], cfg: ClientConfig, out: Path
+    frames: list[Frame],
+    cfg: ClientConfig,
+    out: Path,
+    transport: httpx.AsyncBaseTransport | None = None,
 ) -> list[FrameResult]:
-    """Post the frames not done yet, write the outputs and ``index.html`` -> every result."""
+    """Post the frames not done yet, write the outputs and ``index.html`` -> every result.
+
+    ``transport`` replaces httpx's network transport (tests inject failures with it)."""
     if cfg.concurrency < 1:
         raise ValueError(f"concurrency must be >= 1, got {cfg.concurrency}")
     out = Path(out)
@@ -236,7 +248,7 @@ def run_client(
         else:
             todo.append(f)
     if todo:
-        results += asyncio.run(_run(todo, cfg, out))
+        results += asyncio.run(_run(todo, cfg, out, transport))
     results.sort(key=lambda r: r.name)
     write_report(out, results)
     return results

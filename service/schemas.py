@@ -4,8 +4,10 @@ Grid layout in every response (ROS ``nav_msgs/OccupancyGrid`` order): the map fr
 velodyne frame (x forward, y left, metres). ``width`` counts cells along x, ``height`` along y;
 ``origin`` is the corner (x_min, y_min) of cell (0, 0) with identity orientation. Flat ``data``
 is row-major with **row 0 at y_min** (the car's right, bottom-up as ROS draws it):
-``data[row * width + col]`` is the cell covering x in [x_min + col * res, ...) and
-y in [y_min + row * res, ...). Decoded layers (``semantic``, ``probability``) and path cells use
+``data[row * width + col]`` is the cell covering x in [x_min + col * res, x_min + (col + 1) *
+res) and y in (y_min + row * res, y_min + (row + 1) * res] (``perception.grid.GridSpec``
+floors from y_max, so a y exactly on a row boundary belongs to the row below it: the sensor at
+y = 0 is in row ``height / 2 - 1``). Decoded layers (``semantic``, ``probability``) and path cells use
 the same (row, col). This is the BEV image order flipped vertically: PNG row r is grid row
 ``height - 1 - r`` (the PNG draws forward to the right with the car's left at the top).
 """

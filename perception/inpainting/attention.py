@@ -18,7 +18,9 @@ Steps, for a foreground map ``f`` (the queries) and a background map ``b`` (the 
 Masking is strict: a source patch is valid only when no hole cell lies under any cell it reads
 (its k x k small patch after the r x r nearest downsampling, and its raw patch), so hole
 features can never reach the output. Unlike the paper's code, masked sources get ``-inf``
-scores instead of 0 before the softmax, so they take no share of the normaliser either.
+scores instead of 0 before the softmax, so they take no share of the normaliser either, and
+their raw scores are zeroed before the fusion, which would otherwise add them to the scores of
+their valid neighbours.
 Any even grid size divisible by r works; the number of patches follows the input.
 """
 
@@ -148,9 +150,11 @@ class ContextualAttention(nn.Module):
         # One grouped convolution scores every sample against its own patches.
         scores = F.conv2d(f_s.reshape(1, bsz * c, hs, ws), keys, padding=k // 2, groups=bsz)
         scores = scores.view(bsz, n, hs, ws)
-        if self.fuse:
-            scores = fuse_scores(scores, self.fuse_k)
         valid = source_valid(hole, r, k)  # (B, L)
+        if self.fuse:
+            # Zero the hole sources first: fusion adds neighbouring sources' scores, which would
+            # otherwise carry hole features into the weights of valid sources.
+            scores = fuse_scores(scores * valid[:, :, None, None].to(scores.dtype), self.fuse_k)
         # A sample without any valid source: uniform softmax, zeroed below (no NaN gradients).
         usable = valid | ~valid.any(dim=1, keepdim=True)
         logits = (scores * self.softmax_scale).masked_fill(~usable[:, :, None, None], float("-inf"))

@@ -67,9 +67,17 @@ class Inpainter:
         device: str = "cpu",
         name: str | None = None,
         version: str = "unversioned",
+        precision: str = "fp32",
+        channels_last: bool = True,
     ) -> None:
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         self.device = torch.device(device)
+        self.precision = precision
         self.model = model.to(self.device).eval()
+        if channels_last:
+            # Same arithmetic, faster convolutions on CPU (oneDNN prefers NHWC).
+            self.model = self.model.to(memory_format=torch.channels_last)
         self.config = config
         self.meta = dict(meta or {})
         self.name = name or str(self.meta.get("name", "deepfill-v1-semantic"))
@@ -78,29 +86,39 @@ class Inpainter:
 
     @classmethod
     def load(
-        cls, path: str | Path, device: str = "cpu", threads: int | None = None
+        cls,
+        path: str | Path,
+        device: str = "cpu",
+        threads: int | None = None,
+        precision: str = "fp32",
     ) -> Inpainter:
         """Load an export or training checkpoint (``torch.load(weights_only=True)``).
 
         Errors name the file and the first missing, unexpected or mis-shaped key.
-        ``threads`` sets ``torch.set_num_threads`` (process-wide) when given.
+        ``threads`` sets ``torch.set_num_threads`` (process-wide) when given. ``precision``
+        ``"bf16"`` runs the network under bfloat16 autocast (about 2.5x faster on CPUs with
+        AMX/AVX512-BF16; class argmax may differ on near-ties).
         """
         path = Path(path)
         if threads is not None:
             torch.set_num_threads(int(threads))
         model, config, meta = load_export(path, map_location="cpu")
         assert isinstance(model, InpaintNet)
-        return cls(model, config, meta, device=device, version=_file_version(path))
+        return cls(
+            model, config, meta, device=device, version=_file_version(path), precision=precision
+        )
 
     @classmethod
-    def default(cls, device: str = "cpu", threads: int | None = None) -> Inpainter:
+    def default(
+        cls, device: str = "cpu", threads: int | None = None, precision: str = "fp32"
+    ) -> Inpainter:
         """Load the shipped ``weights/inpaint.pt``."""
         if not DEFAULT_WEIGHTS.is_file():
             raise FileNotFoundError(
                 f"{DEFAULT_WEIGHTS}: shipped inpainting weights not found (train with "
                 f"'imagine train' and copy RUN_DIR/inpaint.pt there)"
             )
-        return cls.load(DEFAULT_WEIGHTS, device=device, threads=threads)
+        return cls.load(DEFAULT_WEIGHTS, device=device, threads=threads, precision=precision)
 
     @torch.inference_mode()
     def predict_working(
@@ -113,7 +131,11 @@ class Inpainter:
         """
         c = torch.from_numpy(classes.astype(np.int64))[None].to(self.device)
         m = torch.from_numpy(mask.astype(bool))[None].to(self.device)
-        probs = torch.softmax(self.model(c, m).refined.float(), dim=1)[0].cpu().numpy()
+        with torch.autocast(
+            self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
+        ):
+            logits = self.model(c, m).refined
+        probs = torch.softmax(logits.float(), dim=1)[0].cpu().numpy()
         known = classes > 0
         hole = mask & ~known
         out = classes.astype(np.uint8).copy()

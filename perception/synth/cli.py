@@ -24,7 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Resumable: finished frames are skipped. Deterministic for --seed."
         ),
     )
-    p.add_argument("--out", required=True, type=Path, help="data set root; sequences go to OUT/sequences/XX")
+    p.add_argument(
+        "--out", required=True, type=Path, help="data set root; sequences go to OUT/sequences/XX"
+    )
     p.add_argument(
         "--sequences", default="00-10",
         help="sequence numbers, e.g. 00-10 (default) or 0,3,5-7; 00-09 train, 10 is the test sequence",
@@ -38,7 +40,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="world style; mixed (default) cycles downtown, suburb, residential over the "
         "sequences and makes 10 a suburb",
     )  # fmt: skip
-    p.add_argument("--seed", type=int, default=_DEFAULT.seed, help="random seed (default 0); same seed, same data")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=_DEFAULT.seed,
+        help="random seed (default 0); same seed, same data",
+    )
     p.add_argument(
         "--stereo", action=argparse.BooleanOptionalAction, default=_DEFAULT.stereo,
         help="render the stereo pair, disparity and semantic image on voxel frames (default on)",
@@ -47,7 +54,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--azimuth-steps", type=int, default=_DEFAULT.lidar.azimuth_steps,
         help=f"lidar firings per laser per turn (default {_DEFAULT.lidar.azimuth_steps}; the HDL-64E has ~2048)",
     )  # fmt: skip
-    p.add_argument("--jobs", type=int, default=1, help="sequences generated in parallel, one process each (default 1)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="sequences generated in parallel, one process each (default 1)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_synth)
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+import numba
 import numpy as np
 import open3d as o3d
 
@@ -38,6 +39,7 @@ __all__ = [
     "ray_directions",
     "simulate_scan",
     "NIR_REFLECTIVITY",
+    "transform_points",
 ]
 
 
@@ -77,7 +79,9 @@ class LidarConfig:
         if self.n_beams < 1 or self.azimuth_steps < 1:
             raise ValueError("LidarConfig: n_beams and azimuth_steps must be >= 1")
         if self.beam_layout not in ("two_block", "even"):
-            raise ValueError(f"LidarConfig.beam_layout must be two_block|even, got {self.beam_layout!r}")
+            raise ValueError(
+                f"LidarConfig.beam_layout must be two_block|even, got {self.beam_layout!r}"
+            )
         if self.beam_layout == "two_block" and self.n_beams != 64:
             raise ValueError("LidarConfig: the two_block layout has exactly 64 beams")
         if not self.fov_down_deg < self.fov_up_deg:
@@ -126,9 +130,13 @@ class MeshScene:
         n_tri = len(t)
         for name in ("tri_class", "tri_instance", "tri_albedo"):
             if len(getattr(mesh, name)) != n_tri:
-                raise ValueError(f"mesh.{name} has {len(getattr(mesh, name))} rows, expected {n_tri}")
+                raise ValueError(
+                    f"mesh.{name} has {len(getattr(mesh, name))} rows, expected {n_tri}"
+                )
         if v.ndim != 2 or v.shape[1] != 3 or t.ndim != 2 or t.shape[1] != 3:
-            raise ValueError(f"mesh needs (V,3) vertices and (T,3) triangles, got {v.shape}, {t.shape}")
+            raise ValueError(
+                f"mesh needs (V,3) vertices and (T,3) triangles, got {v.shape}, {t.shape}"
+            )
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t))
         self.tri_class = np.asarray(mesh.tri_class, dtype=np.uint16)
@@ -138,7 +146,9 @@ class MeshScene:
         bright = self.tri_albedo.mean(axis=1)
         self.tri_reflectivity = np.clip(_NIR_LUT[self.tri_class] * (0.5 + bright), 0.02, 1.0)
 
-    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def cast(
+        self, origins: np.ndarray, dirs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cast rays (world frame). ``origins`` (N, 3) or (3,), ``dirs`` (N, 3) (any length:
         the hit distance is in units of ``|dir|``) -> (t_hit (N,) float32, inf on a miss;
         triangle id (N,) int64, -1 on a miss; face normal (N, 3) float32)."""
@@ -157,8 +167,28 @@ class MeshScene:
         dirs = np.asarray(dirs, dtype=np.float32)
         origins = np.broadcast_to(np.asarray(origins, dtype=np.float32), dirs.shape)
         rays = np.ascontiguousarray(np.concatenate([origins, dirs], axis=1))
-        ans = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=t_far, nthreads=self.nthreads)
+        ans = self.scene.test_occlusions(
+            o3d.core.Tensor(rays), tnear=0.0, tfar=t_far, nthreads=self.nthreads
+        )
         return ans.numpy().astype(bool)
+
+
+@numba.njit(cache=True)
+def _transform(p, rot, trans):  # noqa: ANN001, ANN202
+    out = np.empty((p.shape[0], 3), dtype=np.float32)
+    for i in range(p.shape[0]):
+        x, y, z = p[i, 0], p[i, 1], p[i, 2]
+        for r in range(3):
+            out[i, r] = rot[r, 0] * x + rot[r, 1] * y + rot[r, 2] * z + trans[r]
+    return out
+
+
+def transform_points(points: np.ndarray, rot: np.ndarray, trans: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) -> (N, 3) float32 ``rot @ p + trans``. A compiled loop: numpy's BLAS matmul of
+    an (N, 3) by (3, 3) product gains nothing and its threads stall on a busy machine."""
+    p = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
+    t = np.zeros(3) if trans is None else np.asarray(trans, dtype=np.float64)
+    return _transform(p, np.ascontiguousarray(rot, dtype=np.float64), t)
 
 
 def beam_elevations_deg(cfg: LidarConfig) -> np.ndarray:
@@ -202,7 +232,7 @@ def simulate_scan(
         raise ValueError(f"velo_pose must be (4, 4), got {pose.shape}")
     d_sensor = ray_directions(cfg) if directions is None else directions
     n_rays = len(d_sensor)
-    d_world = d_sensor @ pose[:3, :3].T.astype(np.float32)
+    d_world = transform_points(d_sensor, pose[:3, :3])
     t_hit, prim, normals = scene.cast(pose[:3, 3], d_world)
     hit = prim >= 0
     idx = np.flatnonzero(hit)
@@ -220,10 +250,14 @@ def simulate_scan(
     keep = (rng_t <= max_r) & (u_drop >= p_drop) & (r >= cfg.min_range_m)
     idx, tri, r = idx[keep], tri[keep], r[keep]
     xyz = d_sensor[idx].astype(np.float64) * r[:, None]
-    remission = np.clip(rho[keep] * (0.3 + 0.7 * cos_inc[keep]) * (1.0 + 0.05 * rem_noise[keep]), 0, 1)
+    remission = np.clip(
+        rho[keep] * (0.3 + 0.7 * cos_inc[keep]) * (1.0 + 0.05 * rem_noise[keep]), 0, 1
+    )
     points = np.empty((len(idx), 4), dtype=np.float32)
     points[:, :3] = xyz
     points[:, 3] = remission
-    labels = scene.tri_class[tri].astype(np.uint32) | (scene.tri_instance[tri].astype(np.uint32) << 16)
+    labels = scene.tri_class[tri].astype(np.uint32) | (
+        scene.tri_instance[tri].astype(np.uint32) << 16
+    )
     beam = (idx // cfg.azimuth_steps).astype(np.uint8)
     return LidarScan(points=points, labels=labels, beam=beam)

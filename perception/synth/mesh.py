@@ -25,6 +25,7 @@ __all__ = [
     "ellipsoid",
     "quad",
     "triangulate_polygon",
+    "bridge_holes",
     "polygon_area",
 ]
 
@@ -216,6 +217,56 @@ def _earclip(x: np.ndarray, y: np.ndarray) -> np.ndarray:  # pragma: no cover - 
     return out[:count]
 
 
+def _crosses(m: np.ndarray, v: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
+    """Does segment m-v properly cross any segment a[i]-b[i]? (Shared end points don't count.)"""
+    if not len(a):
+        return False
+    share = (np.all(a == m, 1) | np.all(a == v, 1) | np.all(b == m, 1) | np.all(b == v, 1))
+
+    def orient(p, q, r):
+        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (
+            r[..., 0] - p[..., 0]
+        )
+
+    o1 = orient(m, v, a)
+    o2 = orient(m, v, b)
+    o3 = orient(a, b, m)
+    o4 = orient(a, b, v)
+    hit = (o1 * o2 < 0) & (o3 * o4 < 0) & ~share
+    return bool(hit.any())
+
+
+def bridge_holes(outer: np.ndarray, holes: Sequence[np.ndarray]) -> np.ndarray:
+    """One weakly simple outline (N, 2) from a counter-clockwise outer ring and clockwise (or
+    any-winding: they are reoriented) holes, each joined to the outline by a two-way cut to its
+    nearest visible vertex. Feed the result to ``triangulate_polygon``."""
+    poly = np.asarray(outer, np.float64)
+    if polygon_area(poly) < 0:
+        poly = poly[::-1]
+    hs = []
+    for h in holes:
+        h = np.asarray(h, np.float64)
+        if len(h) < 3:
+            continue
+        hs.append(h[::-1] if polygon_area(h) > 0 else h)
+    hs.sort(key=lambda h: -float(h[:, 0].max()))
+    for k, h in enumerate(hs):
+        m_i = int(np.argmax(h[:, 0]))
+        m = h[m_i]
+        others = [x for j, x in enumerate(hs) if j > k]
+        ea = np.concatenate([poly] + [h] + others)
+        eb = np.concatenate([np.roll(poly, -1, 0), np.roll(h, -1, 0)] + [np.roll(x, -1, 0) for x in others])
+        order = np.argsort(np.hypot(*(poly - m).T))
+        vi = int(order[0])
+        for cand in order[:200]:
+            if not _crosses(m, poly[cand], ea, eb):
+                vi = int(cand)
+                break
+        ring = np.concatenate([h[m_i:], h[: m_i + 1]])
+        poly = np.concatenate([poly[: vi + 1], ring, poly[vi:]])
+    return poly
+
+
 def triangulate_polygon(xy: np.ndarray) -> np.ndarray:
     """Ear-clip a simple polygon (N, 2) (either winding, concave allowed, not closed by a
     repeated first point) -> (T, 3) int32 indices into ``xy``, counter-clockwise.
@@ -285,9 +336,13 @@ def box(center: Sequence[float], size: Sequence[float], yaw: float, cls: int, in
 
 def flat_polygon(polygon_xy: np.ndarray, z: float, cls: int, instance: int = 0,
                  albedo: Rgb = (0.5, 0.5, 0.5), jitter: float = 0.0,
-                 rng: np.random.Generator | None = None) -> SemanticMesh:  # fmt: skip
-    """A horizontal polygon (N, 2) at height ``z``, facing up; concave outlines allowed."""
+                 rng: np.random.Generator | None = None,
+                 holes: Sequence[np.ndarray] = ()) -> SemanticMesh:  # fmt: skip
+    """A horizontal polygon (N, 2) at height ``z``, facing up; concave outlines and holes
+    (list of (M, 2) rings) allowed."""
     xy = np.asarray(polygon_xy, np.float64)
+    if len(holes):
+        xy = bridge_holes(xy, holes)
     tri = triangulate_polygon(xy)
     v = np.column_stack([xy, np.full(len(xy), z)])
     return _mesh(v, tri, cls, instance, albedo, jitter, rng)

@@ -39,6 +39,14 @@ def rect(center: np.ndarray, length: float, width: float, yaw: float) -> np.ndar
     return np.array([p - ex - ey, p + ex - ey, p + ex + ey, p - ex + ey])
 
 
+def _hull(vertices: np.ndarray) -> np.ndarray:
+    """Convex hull (K, 2) of the xy of some vertices (a crown's top-down outline)."""
+    import cv2
+
+    h = cv2.convexHull(np.ascontiguousarray(vertices[:, :2], np.float32).reshape(-1, 1, 2))
+    return h.reshape(-1, 2).astype(np.float64)
+
+
 _CAR_COLOURS = np.array(
     [[0.8, 0.8, 0.82], [0.1, 0.1, 0.12], [0.55, 0.56, 0.6], [0.6, 0.08, 0.08], [0.1, 0.2, 0.5],
      [0.9, 0.9, 0.88], [0.3, 0.35, 0.3], [0.7, 0.6, 0.4], [0.2, 0.4, 0.7], [0.45, 0.1, 0.15]],
@@ -158,26 +166,25 @@ class Scene:
         g = np.array([rng.uniform(0.15, 0.35), rng.uniform(0.35, 0.6), rng.uniform(0.1, 0.25)])
         rz = crown_h / 2
         rxy = crown_r if not conifer else crown_r * 0.8
-        self.meshes.append(ellipsoid((xy[0], xy[1], base_z + crown_base + rz),
-                                     (rxy, rxy * rng.uniform(0.85, 1.15), rz), 70, inst, g,
-                                     segments=8, rings=5, roughness=0.12, rng=rng,
-                                     jitter=0.15))  # fmt: skip
+        crown = ellipsoid((xy[0], xy[1], base_z + crown_base + rz),
+                          (rxy, rxy * rng.uniform(0.85, 1.15), rz), 70, inst, g, segments=8,
+                          rings=5, roughness=0.12, rng=rng, jitter=0.15)  # fmt: skip
+        self.meshes.append(crown)
         self.footprints.append(Footprint("disc", np.asarray(xy, np.float64)[None], 71, base_z,
                                          base_z + trunk_top, max(trunk_r, 0.15)))  # fmt: skip
-        self.footprints.append(Footprint("disc", np.asarray(xy, np.float64)[None], 70,
-                                         base_z + crown_base, base_z + height, rxy))  # fmt: skip
+        self.footprints.append(Footprint("poly", _hull(crown.vertices), 70,
+                                         float(crown.vertices[:, 2].min()), base_z + height))  # fmt: skip
         self.mark_disc(xy, trunk_r + 0.1)
         self._count("tree")
 
     def bush(self, xy: np.ndarray, radius: float, height: float, base_z: float) -> None:
         rng = self.rng
         g = np.array([rng.uniform(0.15, 0.3), rng.uniform(0.3, 0.5), rng.uniform(0.1, 0.2)])
-        self.meshes.append(ellipsoid((xy[0], xy[1], base_z + height * 0.45),
-                                     (radius, radius * rng.uniform(0.8, 1.2), height * 0.55), 70,
-                                     0, g, segments=6, rings=3, roughness=0.15, rng=rng,
-                                     jitter=0.15))  # fmt: skip
-        self.footprints.append(Footprint("disc", np.asarray(xy, np.float64)[None], 70, base_z,
-                                         base_z + height, radius))  # fmt: skip
+        m = ellipsoid((xy[0], xy[1], base_z + height * 0.45),
+                      (radius, radius * rng.uniform(0.8, 1.2), height * 0.55), 70, 0, g,
+                      segments=6, rings=3, roughness=0.15, rng=rng, jitter=0.15)  # fmt: skip
+        self.meshes.append(m)
+        self.footprints.append(Footprint("poly", _hull(m.vertices), 70, base_z, base_z + height))
         self.mark_disc(xy, radius * 0.8)
         self._count("bush")
 

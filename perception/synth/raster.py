@@ -6,11 +6,9 @@ A ``RasterFrame`` maps world metres (x east, y north) to pixels of a square rast
 precision.
 
 The ground mesh is made from the ground raster, so the lidar sees exactly what the truth BEV
-says: every connected region of one class and level becomes one polygon (outer outline only,
-holes filled) placed a few millimetres above the regions that enclose it, so a region drawn
-inside another's hole always wins the ray cast (painter's order by nesting depth). Regions are
-grown by one pixel into their neighbours of the same level first, so adjacent polygons overlap
-instead of leaving cracks. A curb wall runs along every edge of the raised level.
+says: every connected region of one class and level becomes one polygon with holes. Regions
+are grown by one pixel into their neighbours first, so adjacent polygons overlap instead of
+leaving cracks. A curb wall runs along every edge of the raised level.
 """
 
 from __future__ import annotations
@@ -20,7 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from perception.synth.mesh import SemanticMesh, quad, triangulate_polygon
+from perception.synth.mesh import SemanticMesh, flat_polygon, quad
 
 __all__ = ["RasterFrame", "ground_mesh"]
 
@@ -119,20 +117,28 @@ class RasterFrame:
                    int(value), -1, cv2.LINE_8, shift=_SHIFT)  # fmt: skip
 
 
-def _outline(mask: np.ndarray, eps_px: float) -> list[np.ndarray]:
-    """Outer outlines (pixel coords (N, 2) float) of the blobs in a binary crop."""
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    out = []
+def _rings(mask: np.ndarray, eps_px: float, min_area_px: float = 3.0
+           ) -> list[tuple[np.ndarray, list[np.ndarray]]]:  # fmt: skip
+    """Outlines of the blobs in a binary image: [(outer (N, 2) pixel coords, [holes])]."""
+    contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hier is None:
+        return []
+    simp = []
     for c in contours:
-        if len(c) < 3:
-            continue
         s = cv2.approxPolyDP(c, eps_px, True).reshape(-1, 2).astype(np.float64)
-        if len(s) >= 3:
-            out.append(s)
-    return out
+        ok = len(s) >= 3 and abs(cv2.contourArea(s.astype(np.float32))) >= min_area_px
+        simp.append(s if ok else None)
+    out: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}
+    for i, h in enumerate(hier[0]):
+        if h[3] < 0 and simp[i] is not None:
+            out[i] = (simp[i], [])
+    for i, h in enumerate(hier[0]):
+        if h[3] >= 0 and simp[i] is not None and h[3] in out:
+            out[h[3]][1].append(simp[i])
+    return list(out.values())
 
 
-def _rings(mask: np.ndarray, eps_px: float) -> list[tuple[np.ndarray, bool]]:
+def _all_rings(mask: np.ndarray, eps_px: float) -> list[tuple[np.ndarray, bool]]:
     """Every boundary ring (outer and hole) of a binary image: (pixel coords (N, 2), is_hole)."""
     contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     out = []
@@ -149,75 +155,54 @@ def _rings(mask: np.ndarray, eps_px: float) -> list[tuple[np.ndarray, bool]]:
 
 def ground_mesh(ground: np.ndarray, raised: np.ndarray, frame: RasterFrame, curb_m: float,
                 albedo: dict[int, tuple[float, float, float]], base_cls: int = 40,
-                eps_px: float = 1.0, depth_step_m: float = 0.002,
-                rng: np.random.Generator | None = None) -> SemanticMesh:  # fmt: skip
+                eps_px: float = 1.0, rng: np.random.Generator | None = None) -> SemanticMesh:  # fmt: skip
     """Mesh of the ground raster.
 
-    ground (n, n) uint8 raw class per pixel (0 = nothing: shows the base plane);
-    raised (n, n) bool: pixel sits at ``curb_m`` instead of 0 (sidewalks, lawns, ...).
-    The base plane (class ``base_cls``, z = 0) spans the whole raster; every other
-    (class, level) region is a polygon above it. Curb walls face the lower level.
+    ground (n, n) uint8 raw class per pixel (0 = nothing); raised (n, n) bool: the pixel sits
+    at ``curb_m`` instead of 0 (sidewalks, lawns, ...). Every connected (class, level) region
+    becomes one polygon with holes. Regions grow by one pixel first (road-level ones under the
+    curb too), so neighbours overlap instead of leaving cracks; a base plane of ``base_cls``
+    just below z = 0 catches any ray that still slips through. Curb walls face the road.
     ``albedo`` maps raw class -> RGB; each region gets a small random tint.
     """
     gen = rng if rng is not None else np.random.default_rng(0)
     s = frame.size_m
+    zb = -0.02
     meshes: list[SemanticMesh] = [
-        quad(np.array([[0, 0, 0], [s, 0, 0], [s, s, 0], [0, s, 0]], np.float32), base_cls,
+        quad(np.array([[0, 0, zb], [s, 0, zb], [s, s, zb], [0, s, zb]], np.float32), base_cls,
              albedo=albedo.get(base_cls, (0.3, 0.3, 0.3)))  # fmt: skip
     ]
     n = frame.n
     kernel = np.ones((3, 3), np.uint8)
-    # Collect components: (filled area, class, level, pixel outline list).
-    comps: list[tuple[float, int, bool, np.ndarray, tuple[int, int, np.ndarray]]] = []
     for level in (False, True):
-        lvl = (raised == level)
+        lvl = raised == level
         lvl_u8 = lvl.astype(np.uint8)
-        classes = np.unique(ground[lvl])
-        for c in classes:
+        z = curb_m if level else 0.0
+        for c in np.unique(ground[lvl]):
             c = int(c)
-            if c == 0 or (c == base_cls and not level):
+            if c == 0:
                 continue
-            m = ((ground == c) & lvl).astype(np.uint8)
-            m = cv2.dilate(m, kernel) & lvl_u8
+            m = cv2.dilate(((ground == c) & lvl).astype(np.uint8), kernel)
+            if level:
+                m &= lvl_u8
             k, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
             for j in range(1, k):
                 x0, y0, w, h, area = stats[j]
                 if area < 4:
                     continue
                 x0, y0 = max(x0 - 1, 0), max(y0 - 1, 0)
-                x1, y1 = min(x0 + w + 2, n), min(y0 + h + 2, n)
+                x1, y1 = min(x0 + w + 3, n), min(y0 + h + 3, n)
                 crop = (lab[y0:y1, x0:x1] == j).astype(np.uint8)
-                for poly in _outline(crop, eps_px):
-                    a = abs(cv2.contourArea(poly.astype(np.float32)))
-                    comps.append((a, c, level, poly + (x0, y0), (x0, y0, crop)))
-    # Nesting depth: paint filled outlines from the largest down; a region's depth is one more
-    # than the depth most of its own pixels already carry (its encloser's: the one-pixel rims
-    # it shares with neighbours are a minority).
-    comps.sort(key=lambda t: -t[0])
-    depth_img = np.zeros(frame.shape, np.uint8)
-    for _area, c, level, poly, (x0, y0, crop) in comps:
-        pts = np.round(poly).astype(np.int32)
-        h, w = crop.shape
-        under = depth_img[y0:y0 + h, x0:x0 + w][crop.astype(bool)]
-        d = int(np.bincount(under).argmax()) + 1 if len(under) else 1
-        d = min(d, 250)
-        cv2.fillPoly(depth_img, [pts.reshape(-1, 1, 2)], d)
-        z = (curb_m if level else 0.0) + d * depth_step_m
-        xy = frame.to_world(poly)
-        tri = triangulate_polygon(xy)
-        if not len(tri):
-            continue
-        v = np.column_stack([xy, np.full(len(xy), z)])
-        base = np.asarray(albedo.get(c, (0.5, 0.5, 0.5)), np.float32)
-        tint = np.clip(base * (1 + 0.08 * gen.standard_normal()), 0, 1)
-        meshes.append(
-            SemanticMesh(v, tri, np.full(len(tri), c, np.uint16), np.zeros(len(tri), np.uint16),
-                         np.broadcast_to(tint, (len(tri), 3)))  # fmt: skip
-        )
+                for outer, holes in _rings(crop, eps_px):
+                    xy = frame.to_world(outer + (x0, y0))
+                    hs = [frame.to_world(hh + (x0, y0)) for hh in holes]
+                    base = np.asarray(albedo.get(c, (0.5, 0.5, 0.5)), np.float32)
+                    tint = np.clip(base * (1 + 0.08 * gen.standard_normal()), 0, 1)
+                    meshes.append(flat_polygon(xy, z, c, 0, tint, holes=hs))
     # Curb walls along the raised level's edges, facing down-level.
     walls = []
     wall_cls = []
-    for ring, is_hole in _rings(raised.astype(np.uint8), eps_px):
+    for ring, is_hole in _all_rings(raised.astype(np.uint8), eps_px):
         xy = frame.to_world(ring)
         area = 0.5 * float(np.dot(xy[:, 0], np.roll(xy[:, 1], -1))
                            - np.dot(xy[:, 1], np.roll(xy[:, 0], -1)))  # fmt: skip

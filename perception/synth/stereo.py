@@ -25,7 +25,7 @@ import numba
 import numpy as np
 
 from perception.io.calib import Calib
-from perception.synth.lidar import MeshScene
+from perception.synth.lidar import MeshScene, transform_points
 
 __all__ = [
     "StereoConfig",
@@ -123,7 +123,9 @@ def camera_centre_cam0(calib: Calib, cam: int) -> np.ndarray:
 def pixel_rays_cam(cfg: StereoConfig) -> np.ndarray:
     """(H*W, 3) float64 ray directions in the camera frame for every pixel centre, row-major,
     scaled so that z = 1 (the hit parameter is then the depth Z)."""
-    u, v = np.meshgrid(np.arange(cfg.width, dtype=np.float64), np.arange(cfg.height, dtype=np.float64))
+    u, v = np.meshgrid(
+        np.arange(cfg.width, dtype=np.float64), np.arange(cfg.height, dtype=np.float64)
+    )
     d = np.stack([(u - cfg.cx) / cfg.fx, (v - cfg.cy) / cfg.fy, np.ones_like(u)], axis=-1)
     return d.reshape(-1, 3)
 
@@ -238,7 +240,7 @@ def render_view(
     pose = np.asarray(velo_pose, dtype=np.float64)
     cam_to_world = pose @ np.linalg.inv(calib.Tr4)
     centre = cam_to_world[:3, :3] @ camera_centre_cam0(calib, cam) + cam_to_world[:3, 3]
-    d_world = _pixel_rays_cached(cfg) @ cam_to_world[:3, :3].T.astype(np.float32)
+    d_world = transform_points(_pixel_rays_cached(cfg), cam_to_world[:3, :3])
     t_hit, prim, normals = scene.cast(centre, d_world)
     hit = prim >= 0
     h, w = cfg.height, cfg.width

@@ -29,7 +29,7 @@ class StreetStyle:
     curve_frac: float = 0.12
     culdesac_prob: float = 0.15
     culdesac_len_m: tuple[float, float] = (30.0, 60.0)
-    bulb_radius_m: tuple[float, float] = (10.5, 13.0)
+    bulb_radius_m: tuple[float, float] = (11.5, 14.0)
     lane_width_m: tuple[float, float] = (3.0, 3.6)
     four_lane_prob: float = 0.1
     parking_prob: float = 0.3
@@ -41,7 +41,7 @@ class StreetStyle:
     margin_m: float = 45.0
 
 
-@dataclass
+@dataclass(eq=False)
 class Edge:
     """One street. ``pts`` (M, 2) centre line from node ``a`` to node ``b`` (metres)."""
 
@@ -54,6 +54,7 @@ class Edge:
     sidewalk: tuple[float, float]  # width per side (0 = none)
     verge: tuple[float, float]  # width per side (0 = none)
     spur: bool = False
+    stub: bool = False  # runs out of the world: drawn, never driven
 
     @property
     def road_hw(self) -> float:
@@ -146,7 +147,7 @@ def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float
     span = hi - lo
     bx = rng.uniform(*style.block_m)
     by = rng.uniform(*style.block_m) * rng.uniform(0.6, 1.0)
-    theta = rng.uniform(0, np.pi / 2)
+    theta = rng.uniform(-0.3, 0.3)
     c, s = np.cos(theta), np.sin(theta)
     centre = np.array([size_m / 2, size_m / 2])
     reach = span * 0.75
@@ -154,6 +155,7 @@ def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float
     gj = np.arange(-np.ceil(reach / by), np.ceil(reach / by) + 1)
     phase = rng.uniform(0, 1, 2) * (bx, by)
     grid: dict[tuple[int, int], int] = {}
+    outside: dict[tuple[int, int], np.ndarray] = {}
     nodes: list[np.ndarray] = []
     for i in gi:
         for j in gj:
@@ -163,6 +165,8 @@ def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float
             if lo <= p[0] <= hi and lo <= p[1] <= hi:
                 grid[(int(i), int(j))] = len(nodes)
                 nodes.append(p)
+            else:
+                outside[(int(i), int(j))] = p
     node_arr = np.array(nodes)
     links = []
     for (i, j), k in grid.items():
@@ -202,10 +206,36 @@ def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float
         edges.append(_street(a, b, pts, style, rng))
     net = RoadNetwork(node_arr, edges)
     _add_culdesacs(net, style, rng, lo, hi)
-    # Every dead end gets a turning bulb.
-    for k in range(len(net.nodes)):
-        if net.degree(k) == 1 and k not in net.bulbs:
+    # Streets that leave the world from the border nodes, so the town goes on past its edge.
+    inv = {v: k for k, v in remap.items()}
+    old_key = {n: key for key, n in grid.items()}
+    for new_i in range(len(node_arr)):
+        i, j = old_key[inv[new_i]]
+        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            q = outside.get((i + di, j + dj))
+            if q is None or rng.random() < style.drop_prob:
+                continue
+            p = node_arr[new_i]
+            d = (q - p) / max(np.hypot(*(q - p)), 1e-9)
+            far = p + d * (2 * size_m)
+            # Clip at 10 m past the world's edge.
+            t_exit = min(
+                ((0 - 10 - p[k]) / d[k] if d[k] < 0 else (size_m + 10 - p[k]) / d[k])
+                for k in (0, 1) if abs(d[k]) > 1e-9
+            )
+            far = p + d * t_exit
+            net.nodes = np.vstack([net.nodes, far[None]])
+            e = _street(new_i, len(net.nodes) - 1, _bowed(p, far, 0.0), style, rng)
+            e.stub = True
+            net.edges.append(e)
+    # Every drivable dead end gets a turning bulb.
+    for k in range(len(node_arr)):
+        drivable = [i for i, _ in net.incident(k) if not net.edges[i].stub]
+        if len(drivable) == 1 and k not in net.bulbs:
             net.bulbs[k] = float(rng.uniform(*style.bulb_radius_m))
+    for k in list(net.bulbs):
+        if k >= len(node_arr) and net.degree(k) != 1:
+            del net.bulbs[k]
     return net
 
 
@@ -246,7 +276,7 @@ def _add_culdesacs(net: RoadNetwork, style: StreetStyle, rng: np.random.Generato
     """Short dead-end spurs off the middle of some streets, into the block beside them."""
     base_edges = list(net.edges)
     for e in base_edges:
-        if e.length < 70 or rng.random() >= style.culdesac_prob:
+        if e.stub or e.length < 70 or rng.random() >= style.culdesac_prob:
             continue
         t = rng.uniform(0.35, 0.65)
         pts = resample(e.pts, 1.0)
@@ -313,33 +343,47 @@ def _tangent(p: np.ndarray, at_end: bool) -> np.ndarray:
     return d / max(np.hypot(*d), 1e-9)
 
 
+def _dir_near(p: np.ndarray, at_end: bool, span: float = 6.0) -> np.ndarray:
+    """Unit direction of a dense (0.5 m) lane over its last (or first) ``span`` metres."""
+    k = min(int(span / 0.5), len(p) - 1)
+    d = (p[-1] - p[-1 - k]) if at_end else (p[k] - p[0])
+    return d / max(np.hypot(*d), 1e-9)
+
+
 def _uturn(net: RoadNetwork, ei: int, forward: bool, node: int) -> tuple[np.ndarray, float]:
-    """Path around the bulb at dead-end ``node``; returns (points, lane length to cut)."""
+    """Path around the bulb at dead-end ``node`` (counter-clockwise, as right-hand traffic
+    does); returns (points, how much of the lane before the node it replaces)."""
     e = net.edges[ei]
     rb = net.bulbs[node]
     o = 0.5 * e.lane_w
-    r = max(rb - 3.6, o + 1.0)
+    r = max(rb - 2.8, o + 1.0)
     lane = _lane(net, ei, forward)
-    d = _tangent(lane, at_end=True)
+    d = _dir_near(lane, at_end=True, span=8.0)
     left = np.array([-d[1], d[0]])
     c = net.nodes[node]
-    ls = rb + 8.0
-    a = c - d * ls - left * o
-    p = c - left * r
-    q = c + left * r
-    b = c - d * ls + left * o
-    k = 0.45 * ls
-    s_in = _bezier(a, a + d * k, p - d * k, p, 40)
-    ang = np.linspace(-np.pi / 2, np.pi / 2, 60)
-    arc = c + np.outer(np.cos(ang), d) * r + np.outer(np.sin(ang), left) * r
-    s_out = _bezier(q, q - d * k, b + d * k, b, 40)
+
+    def at(u: float, v: float) -> np.ndarray:
+        return c + d * u + left * v
+
+    ls = rb - 0.5
+    th0 = np.deg2rad(-55.0)
+    a, b = at(-ls, -o), at(-ls, o)
+    p = at(r * np.cos(th0), r * np.sin(th0))
+    q = at(r * np.cos(-th0), r * np.sin(-th0))
+    tp = d * -np.sin(th0) + left * np.cos(th0)  # circle tangent (CCW) at p
+    tq = d * -np.sin(-th0) + left * np.cos(-th0)
+    k = 0.4 * float(np.hypot(*(p - a)))
+    s_in = _bezier(a, a + d * k, p - tp * k, p, 40)
+    ang = np.linspace(th0, -th0, 50)
+    arc = c + np.outer(r * np.cos(ang), d) + np.outer(r * np.sin(ang), left)
+    s_out = _bezier(q, q + tq * k, b + d * k, b, 40)
     return np.concatenate([s_in, arc[1:-1], s_out]), ls
 
 
 def plan_route(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> np.ndarray:
     """A smooth drive (dense polyline, ~0.25 m spacing, metres) of at least ``length_m``
     through the network: right-hand lanes, Bezier turns at junctions, U-turns in bulbs."""
-    cand = [i for i, e in enumerate(net.edges) if e.length > 30]
+    cand = [i for i, e in enumerate(net.edges) if e.length > 30 and not e.stub]
     ei = int(rng.choice(cand if cand else np.arange(len(net.edges))))
     forward = bool(rng.random() < 0.5)
     pieces: list[np.ndarray] = []
@@ -355,21 +399,20 @@ def plan_route(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> n
         if dead:
             turn, ls = _uturn(net, ei, forward, n_to)
             c_end = ls + net.edges[ei].lane_w * 0  # lane ends where the U-turn starts
-        seg = _trim(lane, start_cut, c_end)
-        pieces.append(seg)
         if dead:
+            seg = _trim(lane, start_cut, c_end)
+            pieces.append(seg)
             pieces.append(turn)
             nxt, nfwd = ei, not forward
             start_cut = ls
         else:
-            options = [(i, f) for i, f in net.incident(n_to) if i != ei]
+            options = [(i, f) for i, f in net.incident(n_to) if i != ei and not net.edges[i].stub]
             if not options:
                 options = [(ei, not forward)]
-            tin = _tangent(seg, at_end=True)
+            tin = _dir_near(lane, at_end=True)
             weights = []
             for i, f in options:
-                lo = _lane(net, i, f)
-                tout = _tangent(lo, at_end=False)
+                tout = _dir_near(_lane(net, i, f), at_end=False)
                 w = 1.0 + 1.5 * max(float(np.dot(tin, tout)), 0.0)
                 if i in recent:
                     w *= 0.2
@@ -378,10 +421,18 @@ def plan_route(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> n
                 weights.append(w)
             wts = np.array(weights)
             nxt, nfwd = options[int(rng.choice(len(options), p=wts / wts.sum()))]
-            start_cut = net.clearance(n_to)
-            nxt_lane = _trim(_lane(net, nxt, nfwd), start_cut, 0.0)
+            nxt_full = _lane(net, nxt, nfwd)
+            tout = _dir_near(nxt_full, at_end=False)
+            # Clear the junction, and leave room for a turn radius of ~8 m on sharp bends.
+            theta = float(np.arccos(np.clip(np.dot(tin, tout), -1.0, 1.0)))
+            c = max(net.clearance(n_to), 8.0 * np.tan(min(theta, 2.4) / 2))
+            c = min(c, 0.45 * e.length, 0.45 * net.edges[nxt].length)
+            seg = _trim(lane, start_cut, c)
+            pieces.append(seg)
+            start_cut = c
+            nxt_lane = _trim(nxt_full, start_cut, 0.0)
             p0, p3 = seg[-1], nxt_lane[0]
-            t0, t3 = tin, _tangent(nxt_lane, at_end=False)
+            t0, t3 = _tangent(seg, at_end=True), _tangent(nxt_lane, at_end=False)
             k = 0.5 * float(np.hypot(*(p3 - p0)))
             pieces.append(_bezier(p0, p0 + t0 * k, p3 - t3 * k, p3, 30)[1:-1])
         total += sum(float(np.hypot(*np.diff(pp, axis=0).T).sum()) for pp in pieces[-2:])

@@ -33,6 +33,7 @@ import numpy as np
 
 from perception.io.voxels import VOXEL_ORIGIN, VOXEL_SHAPE, VOXEL_SIZE
 from perception.labels import CLASSES
+from perception.synth.lidar import transform_points
 
 __all__ = [
     "VoxelGTConfig",
@@ -103,21 +104,25 @@ class WorldScan:
     pose: np.ndarray
 
 
-def to_world_scan(points: np.ndarray, labels: np.ndarray, velo_pose: np.ndarray, cfg: VoxelGTConfig) -> WorldScan:
+def to_world_scan(
+    points: np.ndarray, labels: np.ndarray, velo_pose: np.ndarray, cfg: VoxelGTConfig
+) -> WorldScan:
     """(N, >=3) velodyne points + (N,) uint32 labels + (4, 4) pose -> ``WorldScan``."""
     pts = np.ascontiguousarray(np.asarray(points, dtype=np.float32)[:, :3])
     r2 = np.einsum("ij,ij->i", pts, pts)
     keep = (r2 >= np.float32(cfg.scan_min_range_m**2)) & (r2 <= np.float32(cfg.scan_max_range_m**2))
     pose = np.asarray(velo_pose, dtype=np.float64)
     # float32 world coordinates: ~0.1 mm precision at 1 km, far below the 0.2 m voxels
-    xyz = pts[keep] @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
+    xyz = transform_points(pts[keep], pose[:3, :3], pose[:3, 3])
     cls = _RAW_TO_COMPACT[np.asarray(labels, dtype=np.uint32)[keep] & 0xFFFF]
     return WorldScan(xyz=xyz, cls=cls, pose=pose)
 
 
 def _voxel_index(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) velodyne metres -> (flat index (M,) int64, which of the N are inside)."""
-    ijk = np.floor((np.asarray(xyz, dtype=np.float64)[:, :3] - VOXEL_ORIGIN) / VOXEL_SIZE).astype(np.int64)
+    ijk = np.floor((np.asarray(xyz, dtype=np.float64)[:, :3] - VOXEL_ORIGIN) / VOXEL_SIZE).astype(
+        np.int64
+    )
     inside = np.all((ijk >= 0) & (ijk < VOXEL_SHAPE), axis=1)
     ijk = ijk[inside]
     flat = (ijk[:, 0] * VOXEL_SHAPE[1] + ijk[:, 1]) * VOXEL_SHAPE[2] + ijk[:, 2]
@@ -165,7 +170,9 @@ def _accumulate(xyz, cls, rot, trans, slot_of, counts, n_used, ox, oy, oz, inv_s
     return n_used
 
 
-def accumulate_labels(scans: list[WorldScan], target_pose: np.ndarray, capacity: int = 1 << 18) -> np.ndarray:
+def accumulate_labels(
+    scans: list[WorldScan], target_pose: np.ndarray, capacity: int = 1 << 18
+) -> np.ndarray:
     """Majority raw label per voxel of the target frame's grid from accumulated scans ->
     uint16 (256, 256, 32), 0 = no points (or only unlabelled ones). ``capacity`` is the
     first guess of occupied voxels (doubled and redone when exceeded)."""
@@ -255,12 +262,17 @@ def _query(q, s, depth, res, margin):  # noqa: ANN001, ANN202
 def sensor_voxel(target_pose: np.ndarray, sensor_pose: np.ndarray) -> np.ndarray:
     """(3,) position of ``sensor_pose``'s origin in continuous voxel units of the target grid
     (voxel (i, j, k) spans [i, i+1) etc.). The target's own sensor is (0, 128, 10)."""
-    rel = np.linalg.inv(np.asarray(target_pose, dtype=np.float64)) @ np.asarray(sensor_pose, dtype=np.float64)
+    rel = np.linalg.inv(np.asarray(target_pose, dtype=np.float64)) @ np.asarray(
+        sensor_pose, dtype=np.float64
+    )
     return (rel[:3, 3] - VOXEL_ORIGIN) / VOXEL_SIZE
 
 
 def hidden_from(
-    occupied: np.ndarray, query_ijk: np.ndarray, sensor_vox: np.ndarray, cfg: VoxelGTConfig = VoxelGTConfig()
+    occupied: np.ndarray,
+    query_ijk: np.ndarray,
+    sensor_vox: np.ndarray,
+    cfg: VoxelGTConfig = VoxelGTConfig(),
 ) -> np.ndarray:
     """Bool (Q,): is the line from each query voxel (Q, 3) int to ``sensor_vox`` (3,) voxel
     units blocked by an occupied voxel of ``occupied`` (256, 256, 32) bool? (z-buffer test)"""
@@ -333,4 +345,6 @@ def voxel_ground_truth(
     chosen = spaced_subset(positions, cfg.visibility_spacing_m)
     others = [sensor_voxel(target_pose, scans[c].pose) for c in chosen]
     occluded, invalid = visibility_masks(label, [current, *others], cfg)
-    return VoxelGT(bin=scan_occupancy(current_points, cfg), label=label, invalid=invalid, occluded=occluded)
+    return VoxelGT(
+        bin=scan_occupancy(current_points, cfg), label=label, invalid=invalid, occluded=occluded
+    )

@@ -88,19 +88,23 @@ class WorldConfig:
     building_height_m: tuple[float, float] = (4.5, 9.0)
     building_prob: float = 0.8
     attached_prob: float = 0.0
-    park_prob: float = 0.12
-    wood_prob: float = 0.12
+    park_prob: float = 0.1
+    wood_prob: float = 0.18
     lot_prob: float = 0.03
     paved_yard_prob: float = 0.1
+    parcel_depth_m: float = 45.0  # deeper land is back land
+    backland_wood_prob: float = 0.6
+    backland_building_prob: float = 0.0
+    passage_prob: float = 0.08  # per street: a footpath / alley into the block
     # Vegetation
-    yard_tree_density: float = 0.6  # trees per 100 m^2 of open yard
-    bush_density: float = 0.5  # bushes per 100 m^2 of open yard
-    street_tree_prob: float = 0.5  # share of street sides with a row of trees
+    yard_tree_density: float = 1.2  # trees per 100 m^2 of open yard
+    bush_density: float = 1.0  # bushes per 100 m^2 of open yard
+    street_tree_prob: float = 0.7  # share of street sides with a row of trees
     street_tree_spacing_m: tuple[float, float] = (8.0, 14.0)
     tree_height_m: tuple[float, float] = (5.0, 14.0)
-    crown_radius_m: tuple[float, float] = (1.5, 4.0)
+    crown_radius_m: tuple[float, float] = (2.0, 4.5)
     conifer_prob: float = 0.2
-    hedge_prob: float = 0.45  # front line of a parcel is a hedge
+    hedge_prob: float = 0.6  # front line of a parcel is a hedge
     front_fence_prob: float = 0.25  # ... or a fence / low wall
     side_fence_prob: float = 0.6  # side and back lot lines
     # Street furniture and objects
@@ -144,6 +148,8 @@ PRESETS: dict[str, WorldConfig] = {
         paved_yard_prob=0.8, yard_tree_density=0.15, bush_density=0.05,
         street_tree_prob=0.35, street_tree_spacing_m=(7.0, 12.0), conifer_prob=0.0,
         hedge_prob=0.02, front_fence_prob=0.05, side_fence_prob=0.3, parked_car_rate=0.75,
+        parcel_depth_m=40.0, backland_wood_prob=0.05, backland_building_prob=0.8,
+        passage_prob=0.25,
         driveway_car_prob=0.2, truck_share=0.08, bicycle_rate=0.02, person_rate=0.02,
         pole_spacing_m=(18.0, 30.0), sign_prob=0.9,
     ),  # fmt: skip
@@ -157,9 +163,11 @@ PRESETS: dict[str, WorldConfig] = {
         parcel_width_m=(12.0, 24.0), setback_m=(2.0, 6.0), building_depth_m=(10.0, 16.0),
         building_width_frac=(0.7, 1.0), building_height_m=(6.0, 16.0), building_prob=0.85,
         attached_prob=0.45, park_prob=0.06, wood_prob=0.03, lot_prob=0.06,
-        paved_yard_prob=0.3, yard_tree_density=0.35, bush_density=0.3,
+        paved_yard_prob=0.15, yard_tree_density=0.5, bush_density=0.4,
         street_tree_prob=0.6, street_tree_spacing_m=(7.0, 12.0), conifer_prob=0.1,
         hedge_prob=0.35, front_fence_prob=0.35, side_fence_prob=0.6, parked_car_rate=0.6,
+        parcel_depth_m=38.0, backland_wood_prob=0.3, backland_building_prob=0.2,
+        passage_prob=0.12,
         driveway_car_prob=0.4, truck_share=0.05, bicycle_rate=0.015, person_rate=0.01,
         pole_spacing_m=(20.0, 35.0), sign_prob=0.7,
     ),  # fmt: skip

@@ -24,6 +24,7 @@ scans of its window: those are read back from disk when already written.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -58,7 +59,13 @@ from perception.io import (
 from perception.render import render_bev, write_png
 from perception.synth.lidar import LidarConfig, MeshLike, MeshScene, ray_directions, simulate_scan
 from perception.synth.stereo import StereoConfig, disparity_to_png16, kitti_calib, render_stereo
-from perception.synth.voxels import VoxelGTConfig, WorldScan, to_world_scan, voxel_ground_truth, window_frames
+from perception.synth.voxels import (
+    VoxelGTConfig,
+    WorldScan,
+    to_world_scan,
+    voxel_ground_truth,
+    window_frames,
+)
 
 __all__ = [
     "PRESET_NAMES",
@@ -93,7 +100,9 @@ class WorldLike(Protocol):
 
     mesh: MeshLike
 
-    def drive(self, n_frames: int, rng: np.random.Generator, speed_mps: float = ..., dt: float = ...) -> np.ndarray: ...
+    def drive(
+        self, n_frames: int, rng: np.random.Generator, speed_mps: float = ..., dt: float = ...
+    ) -> np.ndarray: ...
 
     def truth_bev(self, velo_pose: np.ndarray, grid: GridSpec) -> np.ndarray: ...
 
@@ -129,7 +138,9 @@ class SynthConfig:
         if self.frames_per_sequence < 1:
             raise ValueError(f"frames_per_sequence must be >= 1, got {self.frames_per_sequence}")
         if self.preset != "mixed" and self.preset not in PRESET_NAMES:
-            raise ValueError(f"preset must be one of {', '.join(PRESET_NAMES)} or mixed, got {self.preset!r}")
+            raise ValueError(
+                f"preset must be one of {', '.join(PRESET_NAMES)} or mixed, got {self.preset!r}"
+            )
         lo, hi = self.speed_mps
         if not 0 < lo <= hi:
             raise ValueError(f"speed_mps must be a range 0 < lo <= hi, got {self.speed_mps}")
@@ -210,7 +221,9 @@ class _Paths:
 
     def stereo(self, f: int) -> list[Path]:
         n = frame_name(f)
-        return [self.root / d / f"{n}.png" for d in ("image_2", "image_3", "disparity", "semantic_2")]
+        return [
+            self.root / d / f"{n}.png" for d in ("image_2", "image_3", "disparity", "semantic_2")
+        ]
 
     def bev(self, f: int) -> list[Path]:
         n = frame_name(f)
@@ -276,7 +289,9 @@ def generate_sequence(
 
     vcfg = cfg.voxel
     voxel_frames = range(0, n, vcfg.every)
-    stereo_frames = set(range(n) if cfg.stereo_every_frame else voxel_frames) if cfg.stereo else set()
+    stereo_frames = (
+        set(range(n) if cfg.stereo_every_frame else voxel_frames) if cfg.stereo else set()
+    )
     pending_vox = [v for v in voxel_frames if not _done(paths.voxels(v))]
     positions = poses[:, :3, 3]
     windows = {v: window_frames(positions, v, vcfg) for v in pending_vox}
@@ -309,7 +324,13 @@ def generate_sequence(
             else:
                 if directions is None:
                     directions = ray_directions(cfg.lidar)
-                scan = simulate_scan(get_scene(), poses[f], cfg.lidar, sequence_rng(cfg.seed, seq, _STREAM_LIDAR, f), directions)
+                scan = simulate_scan(
+                    get_scene(),
+                    poses[f],
+                    cfg.lidar,
+                    sequence_rng(cfg.seed, seq, _STREAM_LIDAR, f),
+                    directions,
+                )
                 points, labels = scan.points, scan.labels
                 write_scan(scan_paths[0], points)
                 write_labels(scan_paths[1], labels)
@@ -320,7 +341,13 @@ def generate_sequence(
                     current[f] = points
 
         if f in stereo_frames and not _done(paths.stereo(f)):
-            frame = render_stereo(get_scene(), poses[f], cfg.camera, sequence_rng(cfg.seed, seq, _STREAM_CAMERA, f), calib)
+            frame = render_stereo(
+                get_scene(),
+                poses[f],
+                cfg.camera,
+                sequence_rng(cfg.seed, seq, _STREAM_CAMERA, f),
+                calib,
+            )
             left, right, disp, sem = paths.stereo(f)
             write_image(left, frame.left)
             write_image(right, frame.right)
@@ -336,7 +363,9 @@ def generate_sequence(
             counts["bev"] += 1
 
         for v in ready_at.get(f, []):
-            gt = voxel_ground_truth(current.pop(v), poses[v], [cache[int(j)] for j in windows[v]], vcfg)
+            gt = voxel_ground_truth(
+                current.pop(v), poses[v], [cache[int(j)] for j in windows[v]], vcfg
+            )
             vbin, vlabel, vinvalid, voccluded = paths.voxels(v)
             write_voxel_bits(vbin, gt.bin)
             write_voxel_labels(vlabel, gt.label)
@@ -383,7 +412,9 @@ def parse_sequences(text: str) -> list[int]:
     return sorted(out)
 
 
-def _worker(out: str, seq: int, cfg: SynthConfig, make_world: MakeWorld, q: Any, nthreads: int) -> SequenceReport:
+def _worker(
+    out: str, seq: int, cfg: SynthConfig, make_world: MakeWorld, q: Any, nthreads: int
+) -> SequenceReport:
     return generate_sequence(out, seq, cfg, make_world, progress=q.put, nthreads=nthreads)
 
 
@@ -406,7 +437,9 @@ def generate(
     bar = tqdm(total=total, unit="frame", desc="synth", disable=not show_progress)
     try:
         if jobs == 1 or len(seqs) == 1:
-            reports = [generate_sequence(out, s, cfg, make_world, progress=bar.update) for s in seqs]
+            reports = [
+                generate_sequence(out, s, cfg, make_world, progress=bar.update) for s in seqs
+            ]
         else:
             reports = _generate_parallel(str(out), cfg, seqs, jobs, make_world, bar)
     finally:
@@ -414,17 +447,20 @@ def generate(
     return sorted(reports, key=lambda r: r.sequence)
 
 
-def _generate_parallel(out: str, cfg: SynthConfig, seqs: list[int], jobs: int, make_world: MakeWorld, bar: Any) -> list[SequenceReport]:
+def _generate_parallel(
+    out: str, cfg: SynthConfig, seqs: list[int], jobs: int, make_world: MakeWorld, bar: Any
+) -> list[SequenceReport]:
     ctx = mp.get_context("spawn")  # open3d and numba threads do not survive fork reliably
     nthreads = max(1, (os.cpu_count() or 1) // jobs)
-    with ctx.Manager() as manager, ProcessPoolExecutor(max_workers=min(jobs, len(seqs)), mp_context=ctx) as pool:
+    with (
+        ctx.Manager() as manager,
+        ProcessPoolExecutor(max_workers=min(jobs, len(seqs)), mp_context=ctx) as pool,
+    ):
         q = manager.Queue()
         futures = [pool.submit(_worker, out, s, cfg, make_world, q, nthreads) for s in seqs]
         while not all(fu.done() for fu in futures):
-            try:
+            with contextlib.suppress(queue_mod.Empty):
                 bar.update(q.get(timeout=0.2))
-            except queue_mod.Empty:
-                pass
         while not q.empty():
             bar.update(q.get())
         return [fu.result() for fu in futures]

@@ -44,7 +44,8 @@ def png_bytes(img: np.ndarray) -> bytes:
 
 def tiny_scan() -> tuple[np.ndarray, np.ndarray]:
     """(N, 4) float32 points and (N,) uint32 raw labels: road ground + a building wall."""
-    xs, ys = np.meshgrid(np.arange(6.0, 45.0, 0.25), np.arange(-8.0, 8.0, 0.25))
+    # One point per 0.2 m cell centre, so every ground cell in view is observed.
+    xs, ys = np.meshgrid(np.arange(6.1, 45.0, 0.2), np.arange(-7.9, 8.0, 0.2))
     ground = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, GROUND_Z)])
     wy, wz = np.meshgrid(np.arange(WALL_Y[0], WALL_Y[1], 0.1), np.arange(GROUND_Z, 0.5, 0.2))
     wall = np.column_stack([np.full(wy.size, WALL_X + 0.05), wy.ravel(), wz.ravel()])
@@ -59,19 +60,23 @@ def stereo_pair(width: int = 320, height: int = 96) -> tuple[np.ndarray, np.ndar
     rng = np.random.default_rng(0)
     tex = rng.integers(0, 256, (height, width + STEREO_DISPARITY), dtype=np.uint8)
     tex = cv2.GaussianBlur(tex, (3, 3), 0)
-    left = tex[:, STEREO_DISPARITY:]
-    right = tex[:, :width]
+    # A point at left column u appears at right column u - d.
+    left = tex[:, :width]
+    right = tex[:, STEREO_DISPARITY:]
     return np.dstack([left] * 3), np.dstack([right] * 3)
+
+
+def write_tiny_weights(path: Path) -> Path:
+    """A random-weight export written through the inpainting package's own API."""
+    torch.manual_seed(0)
+    config = InpaintConfig(width=4, refine_width=4)
+    save_export(path, InpaintNet(config), config, {"pool_factor": 2, "name": "tiny-random"})
+    return path
 
 
 @pytest.fixture(scope="session")
 def tiny_weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A random-weight export written through the inpainting package's own API."""
-    torch.manual_seed(0)
-    config = InpaintConfig(width=4, refine_width=4)
-    path = tmp_path_factory.mktemp("weights") / "tiny_inpaint.pt"
-    save_export(path, InpaintNet(config), config, {"pool_factor": 2, "name": "tiny-random"})
-    return path
+    return write_tiny_weights(tmp_path_factory.mktemp("weights") / "tiny_inpaint.pt")
 
 
 def wait_ready(client: TestClient, timeout_s: float = 60.0) -> None:

@@ -61,3 +61,14 @@ def tiny_pairs(tmp_path: Path) -> Path:
     root = tmp_path / "pairs"
     write_pairs(root, {"00": 4, "10": 2}, size=32)
     return root
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one thread is faster, and steadier on a shared 2-core machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -7,7 +7,12 @@ import pytest
 import torch
 from torch import nn
 
-from perception.segmentation.deeplab import build_deeplabv3plus, load_deeplabv3plus, segment
+from perception.segmentation.deeplab import (
+    build_deeplabv3plus,
+    load_deeplabv3plus,
+    normalise_image,
+    segment,
+)
 
 
 def _randomise_bn(model: nn.Module, seed: int = 0) -> None:
@@ -23,10 +28,12 @@ def _randomise_bn(model: nn.Module, seed: int = 0) -> None:
 def _save_vainf(model: nn.Module, path, legacy: bool = False) -> None:
     """As VainF's ``save_ckpt``: model_state + optimizer/scheduler state + numpy best_score."""
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.SGD(params, lr=0.1, momentum=0.9, weight_decay=1e-4)
+    opt = torch.optim.SGD(params, lr=0.1, momentum=0.9)
     for p in params:
         p.grad = torch.zeros_like(p)
-    opt.step()  # creates momentum buffers, as in a real training checkpoint
+    opt.step()  # creates momentum buffers as in a real checkpoint; zero grads leave weights
+    for p in params:
+        p.grad = None
     sched = torch.optim.lr_scheduler.PolynomialLR(opt, total_iters=30000, power=0.9)
     torch.save({"cur_itrs": 30000, "model_state": model.state_dict(),
                 "optimizer_state": opt.state_dict(), "scheduler_state": sched.state_dict(),
@@ -71,22 +78,35 @@ def test_mobilenet_key_layout(mobilenet):
         assert tuple(sd[key].shape) == shape, key
 
 
-@pytest.mark.parametrize("backbone", ["mobilenet", "resnet101"])
-def test_output_stride_sets_dilation_and_feature_size(backbone):
+def test_output_stride_sets_dilation_and_feature_size():
     x = torch.zeros(1, 3, 64, 64)
     for os_, rates in ((16, (6, 12, 18)), (8, (12, 24, 36))):
-        m = build_deeplabv3plus(backbone, 5, os_).eval()
+        m = build_deeplabv3plus("mobilenet", 5, os_).eval()
         got = tuple(m.classifier.aspp.convs[i][0].dilation[0] for i in (1, 2, 3))
         assert got == rates and m.output_stride == os_
         with torch.no_grad():
             low, high = m.backbone(x)
-        assert low.shape[-1] in (15, 16)  # stride 4 (MobileNet's unpadded stem loses a pixel)
-        assert high.shape[-1] in (64 // os_, 64 // os_ - 1)
-        with torch.no_grad():
             assert m(x).shape == (1, 5, 64, 64)
+        # MobileNet's unpadded stride-2 stem loses a pixel: 64 -> 31 -> 16 / 8 / 4.
+        assert low.shape[-1] == 16 and high.shape[-1] == 64 // os_
+    # ResNet-101 at OS 8 (OS 16 is covered by the round-trip test below).
+    m = build_deeplabv3plus("resnet101", 5, 8).eval()
+    assert m.backbone.layer3[0].conv2.stride == (1, 1)
+    assert m.backbone.layer3[1].conv2.dilation == (2, 2)
+    assert m.backbone.layer4[0].conv2.dilation == (2, 2)
+    assert m.backbone.layer4[1].conv2.dilation == (4, 4)
+    with torch.no_grad():
+        low, high = m.backbone(torch.zeros(1, 3, 32, 32))
+    assert low.shape == (1, 256, 8, 8) and high.shape == (1, 2048, 4, 4)
 
 
-def test_vainf_checkpoint_loads_with_identical_output(mobilenet, image, tmp_path):
+@pytest.fixture(scope="module")
+def ref_logits(mobilenet, image) -> torch.Tensor:
+    with torch.no_grad():
+        return mobilenet(normalise_image(image))
+
+
+def test_vainf_checkpoint_loads_with_identical_output(mobilenet, image, ref_logits, tmp_path):
     path = tmp_path / "best_deeplabv3plus_mobilenet_cityscapes_os16.pth"
     _save_vainf(mobilenet, path)
     # Plain weights-only loading refuses the numpy best_score: the fixture is the real format.
@@ -94,16 +114,15 @@ def test_vainf_checkpoint_loads_with_identical_output(mobilenet, image, tmp_path
         torch.load(path, weights_only=True)
     loaded = load_deeplabv3plus(path, "mobilenet", num_classes=19, output_stride=16)
     assert not loaded.training
-    x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
     with torch.no_grad():
-        np.testing.assert_array_equal(loaded(x).numpy(), mobilenet(x).numpy())
+        np.testing.assert_array_equal(loaded(normalise_image(image)).numpy(), ref_logits.numpy())
     labels = segment(loaded, image)
     assert labels.shape == image.shape[:2] and labels.dtype == np.int64
-    np.testing.assert_array_equal(labels, segment(mobilenet, image))
+    np.testing.assert_array_equal(labels, ref_logits[0].argmax(0).numpy())
     assert labels.min() >= 0 and labels.max() < 19
 
 
-def test_numpy1_legacy_checkpoint_loads(mobilenet, image, tmp_path):
+def test_numpy1_legacy_checkpoint_loads(mobilenet, image, ref_logits, tmp_path):
     """A file written by numpy 1.x names the scalar reconstructor numpy.core.multiarray."""
     path = tmp_path / "old.pth"
     _save_vainf(mobilenet, path, legacy=True)
@@ -112,7 +131,7 @@ def test_numpy1_legacy_checkpoint_loads(mobilenet, image, tmp_path):
     path.write_bytes(data.replace(b"numpy._core.multiarray\nscalar",
                                   b"numpy.core.multiarray\nscalar"))
     loaded = load_deeplabv3plus(path, "mobilenet")
-    np.testing.assert_array_equal(segment(loaded, image), segment(mobilenet, image))
+    np.testing.assert_array_equal(segment(loaded, image), ref_logits[0].argmax(0).numpy())
 
 
 def test_resnet101_checkpoint_round_trip(tmp_path):
@@ -123,6 +142,7 @@ def test_resnet101_checkpoint_round_trip(tmp_path):
     sd = m.state_dict()
     assert "backbone.conv1.weight" in sd and "backbone.layer3.22.conv3.weight" in sd
     assert "backbone.layer4.0.downsample.0.weight" in sd and not any("fc." in k for k in sd)
+    assert m.backbone.layer3[0].conv2.stride == (2, 2)
     assert m.backbone.layer4[0].conv2.stride == (1, 1)
     assert m.backbone.layer4[1].conv2.dilation == (2, 2)
     path = tmp_path / "best_deeplabv3plus_resnet101_cityscapes_os16.pth"
@@ -131,6 +151,8 @@ def test_resnet101_checkpoint_round_trip(tmp_path):
     x = torch.randn(1, 3, 33, 41)
     with torch.no_grad():
         np.testing.assert_array_equal(loaded(x).numpy(), m(x).numpy())
+        low, high = loaded.backbone(x)
+    assert low.shape[-2:] == (9, 11) and high.shape[-2:] == (3, 3)  # strides 4 and 16
 
 
 def test_mismatched_checkpoints_fail_naming_file_and_key(mobilenet, tmp_path):
@@ -161,10 +183,10 @@ def test_mismatched_checkpoints_fail_naming_file_and_key(mobilenet, tmp_path):
         build_deeplabv3plus("mobilenet", 19, 32)
 
 
-def test_bare_and_dataparallel_state_dicts_load(mobilenet, image, tmp_path):
+def test_bare_and_dataparallel_state_dicts_load(mobilenet, image, ref_logits, tmp_path):
     path = tmp_path / "dp.pth"
     torch.save({f"module.{k}": v for k, v in mobilenet.state_dict().items()}, path)
     loaded = load_deeplabv3plus(path)
-    np.testing.assert_array_equal(segment(loaded, image), segment(mobilenet, image))
+    np.testing.assert_array_equal(segment(loaded, image), ref_logits[0].argmax(0).numpy())
     with pytest.raises(ValueError, match="uint8"):
         segment(loaded, image.astype(np.float32))

@@ -42,11 +42,6 @@ def pair() -> tuple[np.ndarray, np.ndarray]:
     return left, np.roll(left, -3, axis=1)
 
 
-@pytest.fixture(scope="module")
-def ref_disp(model, pair) -> np.ndarray:
-    return psmnet_disparity(model, *pair)
-
-
 def _save_upstream(model: PSMNet, path, monkeypatch, with_counter: bool = True) -> None:
     """As the released files: {'state_dict': module.-prefixed, ...}, legacy serialisation,
     storages tagged as CUDA tensors (as saved from a GPU)."""
@@ -82,8 +77,7 @@ def test_key_layout_and_size():
     assert not any("disp" in k for k in sd)  # the regression's disparity ramp is not a weight
 
 
-def test_upstream_checkpoint_loads_with_identical_output(model, pair, ref_disp, tmp_path,
-                                                         monkeypatch):
+def test_upstream_checkpoint_loads_with_identical_output(model, pair, tmp_path, monkeypatch):
     path = tmp_path / "pretrained_model_KITTI2015.tar"
     _save_upstream(model, path, monkeypatch)
     # The file really is CUDA-tagged: without map_location it cannot load on this machine.
@@ -98,7 +92,7 @@ def test_upstream_checkpoint_loads_with_identical_output(model, pair, ref_disp, 
     left, right = pair
     out = psmnet_disparity(loaded, left, right)
     assert out.shape == left.shape[:2] and out.dtype == np.float32
-    np.testing.assert_array_equal(out, ref_disp)
+    np.testing.assert_array_equal(out, psmnet_disparity(model, left, right))
     assert np.all((out >= 0) & (out <= MAXDISP - 1))
 
 
@@ -110,11 +104,19 @@ def test_checkpoint_without_batch_counters_loads(model, tmp_path, monkeypatch):
     assert torch.equal(loaded.state_dict()[w], model.state_dict()[w])
 
 
-def test_align_corners_changes_the_output(model, pair, ref_disp):
+def test_align_corners_option_reaches_both_upsamplings(model):
+    """The flag changes the pyramid upsampling and the cost-volume upsampling."""
     other = PSMNet(MAXDISP, align_corners=False)
     other.load_state_dict(model.state_dict())
     other.eval()
-    assert np.abs(psmnet_disparity(other, *pair) - ref_disp).max() > 1e-3
+    x = torch.randn(1, 3, 256, 256, generator=torch.Generator().manual_seed(0))
+    cost = torch.randn(1, 1, MAXDISP // 4, 64, 64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        fa, fb = model.feature_extraction(x), other.feature_extraction(x)
+        da, db = model._regress(cost, (256, 256)), other._regress(cost, (256, 256))
+    assert (fa - fb).abs().max() > 1e-4
+    assert (da - db).abs().max() > 1e-3
+    assert da.shape == (1, 1, 256, 256) and float(da.min()) >= 0 and float(da.max()) <= 15
 
 
 def test_padding_top_and_right(pair):

@@ -79,7 +79,11 @@ def toy_mesh(parts: list[Part]) -> ToyMesh:
     nv = 0
     for p in parts:
         flat = p.lo[2] == p.hi[2]
-        v = quad_vertices(p.lo[0], p.hi[0], p.lo[1], p.hi[1], p.lo[2]) if flat else box_vertices(p.lo, p.hi)
+        v = (
+            quad_vertices(p.lo[0], p.hi[0], p.lo[1], p.hi[1], p.lo[2])
+            if flat
+            else box_vertices(p.lo, p.hi)
+        )
         f = _QUAD_FACES if flat else _BOX_FACES
         verts.append(v)
         faces.append(f + nv)
@@ -101,7 +105,9 @@ class ToyWorld:
         self.mesh = toy_mesh(self.parts)
         self.length = length
 
-    def drive(self, n_frames: int, rng: np.random.Generator, speed_mps: float = 8.0, dt: float = 0.1) -> np.ndarray:
+    def drive(
+        self, n_frames: int, rng: np.random.Generator, speed_mps: float = 8.0, dt: float = 0.1
+    ) -> np.ndarray:
         y = float(rng.uniform(-1.5, -0.5))  # right-hand lane, a random offset per drive
         poses = np.tile(np.eye(4), (n_frames, 1, 1))
         poses[:, 0, 3] = -self.length / 2 + 20 + speed_mps * dt * np.arange(n_frames)
@@ -115,11 +121,18 @@ class ToyWorld:
         pw = np.stack([x, y, np.zeros_like(x), np.ones_like(x)], 1) @ np.asarray(velo_pose).T
         raw = np.zeros(len(x), np.uint16)
         for p in self.parts:  # later parts (objects) paint over the ground
-            inside = (pw[:, 0] >= p.lo[0]) & (pw[:, 0] < p.hi[0]) & (pw[:, 1] >= p.lo[1]) & (pw[:, 1] < p.hi[1])
+            inside = (
+                (pw[:, 0] >= p.lo[0])
+                & (pw[:, 0] < p.hi[0])
+                & (pw[:, 1] >= p.lo[1])
+                & (pw[:, 1] < p.hi[1])
+            )
             raw[inside] = p.raw
         return raw_to_train(raw).reshape(grid.shape)
 
 
 def flat_world(size: float = 400.0, raw: int = 40, albedo: float = 0.8) -> ToyMesh:
     """Only an infinite-looking ground plane at z = 0 (bright, so every beam returns)."""
-    return toy_mesh([Part((-size / 2, -size / 2, 0.0), (size / 2, size / 2, 0.0), raw, albedo=(albedo,) * 3)])
+    return toy_mesh(
+        [Part((-size / 2, -size / 2, 0.0), (size / 2, size / 2, 0.0), raw, albedo=(albedo,) * 3)]
+    )

@@ -1,0 +1,235 @@
+"""Compiled Theta* kernels (numba); `planning.theta_star` is the public API.
+
+Grid layout as in `planning._astar_kernels` (padded by one blocked cell, flattened row-major,
+width `cols + 2`; the same uint8 `state` codes FREE / OPEN / CLOSED / BLOCKED), the same
+neighbour order and corner rule for grid moves, and A*'s 4-ary heap with decrease-key over a
+scalar key `g * (1 - TIE_EPS) + h` (deeper node first on f ties, as A*).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from planning._astar_kernels import BLOCKED, CLOSED, OPEN, SQRT2, TIE_EPS
+
+# A closed cell is reopened only for a path shorter by more than this (relative): well above
+# float rounding, so rounding noise never reopens a cell.
+REOPEN_RTOL = 1e-12
+
+ARITY = 4
+D_ROW = (-1, 1, 0, 0, -1, -1, 1, 1)
+D_COL = (0, 0, -1, 1, -1, 1, -1, 1)
+
+
+@njit(cache=True, nogil=True)
+def line_of_sight(state: np.ndarray, width: int, a: int, b: int, corner_cutting: bool) -> bool:
+    """Does the segment between the centres of cells `a` and `b` (flat padded) cross only free
+    cells?
+
+    Cell (r, c) is the unit square centred on (r, c). The walk visits every cell whose interior
+    the segment crosses (a supercover, exact in integers: the next grid line crossed is found by
+    comparing (2i + 1) * |dc| with (2j + 1) * |dr|). Where the segment passes exactly through a
+    grid corner it goes diagonally; the two cells it only touches there are then checked like
+    A*'s diagonal move: ignored with `corner_cutting`, required free without. So between two
+    8-adjacent cells this is exactly A*'s move rule. The cells at `a` and `b` are checked too.
+    """
+    ar = a // width
+    ac = a - ar * width
+    br = b // width
+    bc = b - br * width
+    n_r = br - ar if br >= ar else ar - br
+    n_c = bc - ac if bc >= ac else ac - bc
+    s_r = 1 if br >= ar else -1
+    s_c = 1 if bc >= ac else -1
+    if state[a] == BLOCKED:
+        return False
+    r = ar
+    c = ac
+    i = 0  # row boundaries crossed
+    j = 0  # column boundaries crossed
+    while i < n_r or j < n_c:
+        if i >= n_r:
+            c += s_c
+            j += 1
+        elif j >= n_c:
+            r += s_r
+            i += 1
+        else:
+            tr = (2 * i + 1) * n_c  # next row boundary at t = (2i + 1) / (2 n_r), scaled
+            tc = (2 * j + 1) * n_r
+            if tr < tc:
+                r += s_r
+                i += 1
+            elif tc < tr:
+                c += s_c
+                j += 1
+            else:
+                if not corner_cutting and (
+                    state[(r + s_r) * width + c] == BLOCKED or state[r * width + c + s_c] == BLOCKED
+                ):
+                    return False
+                r += s_r
+                c += s_c
+                i += 1
+                j += 1
+        if state[r * width + c] == BLOCKED:
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _dist(width: int, a: int, b: int) -> float:
+    ar = a // width
+    br = b // width
+    dr = float(br - ar)
+    dc = float((b - br * width) - (a - ar * width))
+    return np.sqrt(dr * dr + dc * dc)
+
+
+# nogil: the service may plan from several worker threads at once.
+@njit(cache=True, nogil=True)
+def search(
+    state: np.ndarray, width: int, start: int, goal: int, corner_cutting: bool
+) -> tuple[float, int, np.ndarray]:
+    """Theta* (Nash et al. 2007) from `start` to `goal` over `state` (modified in place).
+
+    Expanding u, each neighbour v gets path 1 (straight from u's parent, if it sees v) or else
+    path 2 (the grid move u -> v). Unlike the paper, a closed cell is reopened when a path
+    shorter by more than REOPEN_RTOL reaches it: with the Euclidean heuristic (consistent for
+    straight segments) this makes the result never longer than the 8-connected optimum, which
+    plain Theta* does not promise. Returns (length or inf; expansions; int64 flat waypoints
+    start..goal, empty when unreachable).
+    """
+    n = state.size
+    g = np.empty(n, np.float64)
+    parent = np.empty(n, np.int32)
+    heap_key = np.empty(n, np.float64)
+    heap_node = np.empty(n, np.int32)
+    pos = np.empty(n, np.int32)
+    goal_r = goal // width
+    goal_c = goal - goal_r * width
+    keep = 1.0 - TIE_EPS
+
+    g[start] = 0.0
+    parent[start] = -1
+    state[start] = OPEN
+    heap_key[0] = 0.0
+    heap_node[0] = start
+    pos[start] = 0
+    size = 1
+    expansions = 0
+    found = False
+
+    while size > 0:
+        u = heap_node[0]
+        size -= 1
+        if size > 0:
+            key = heap_key[size]
+            node = heap_node[size]
+            i = 0
+            while True:
+                first = ARITY * i + 1
+                if first >= size:
+                    break
+                c = first
+                kc = heap_key[first]
+                end = first + ARITY if first + ARITY <= size else size
+                for j in range(first + 1, end):
+                    if heap_key[j] < kc:
+                        kc = heap_key[j]
+                        c = j
+                if not kc < key:
+                    break
+                heap_key[i] = heap_key[c]
+                w = heap_node[c]
+                heap_node[i] = w
+                pos[w] = i
+                i = c
+            heap_key[i] = key
+            heap_node[i] = node
+            pos[node] = i
+        state[u] = CLOSED
+        expansions += 1
+        if u == goal:
+            found = True
+            break
+        gu = g[u]
+        p = parent[u]
+        gp = g[p] if p >= 0 else 0.0
+        for k in range(8):
+            dr = D_ROW[k]
+            dc = D_COL[k]
+            v = u + dr * width + dc
+            sv = state[v]
+            if sv == BLOCKED:
+                continue
+            if k < 4:
+                step = 1.0
+            else:
+                if not corner_cutting and (
+                    state[u + dr * width] == BLOCKED or state[u + dc] == BLOCKED
+                ):
+                    continue
+                step = SQRT2
+            if sv == CLOSED:
+                bound = g[v] * (1.0 - REOPEN_RTOL)
+            elif sv == OPEN:
+                bound = g[v]
+            else:
+                bound = np.inf
+            # Path 1 is never longer than path 2 (g[u] >= g[p] + |p u|, triangle inequality), so
+            # when even path 1 cannot beat g[v], skip the line-of-sight walk.
+            if p >= 0:
+                d1 = gp + _dist(width, p, v)
+                if not d1 < bound:
+                    continue
+                if line_of_sight(state, width, p, v, corner_cutting):
+                    ng = d1
+                    par = p
+                else:
+                    ng = gu + step
+                    par = u
+            else:
+                ng = gu + step
+                par = u
+            if not ng < bound:
+                continue
+            if sv == OPEN:
+                i = pos[v]
+            else:
+                i = size
+                size += 1
+            g[v] = ng
+            parent[v] = par
+            state[v] = OPEN
+            vr = v // width
+            hr = float(vr - goal_r)
+            hc = float((v - vr * width) - goal_c)
+            key = ng * keep + np.sqrt(hr * hr + hc * hc)
+            while i > 0:
+                q = (i - 1) >> 2
+                if not key < heap_key[q]:
+                    break
+                heap_key[i] = heap_key[q]
+                w = heap_node[q]
+                heap_node[i] = w
+                pos[w] = i
+                i = q
+            heap_key[i] = key
+            heap_node[i] = v
+            pos[v] = i
+
+    if not found:
+        return np.inf, expansions, np.empty(0, np.int64)
+    length = 0
+    v = goal
+    while v != -1:
+        length += 1
+        v = parent[v]
+    path = np.empty(length, np.int64)
+    v = goal
+    for j in range(length - 1, -1, -1):
+        path[j] = v
+        v = parent[v]
+    return g[goal], expansions, path

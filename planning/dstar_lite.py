@@ -1,0 +1,292 @@
+"""D* Lite (Koenig & Likhachev 2002, optimised version): incremental replanning on A*'s grid.
+
+The graph, the move costs and the input checks are exactly those of `planning.astar` (8-connected,
+straight 1 / diagonal sqrt(2), the same ``corner_cutting`` rule, optional ``cell_cost`` with a move
+u -> v costing ``length * (cell_cost[u] + cell_cost[v]) / 2``, octile heuristic scaled by the
+smallest cell cost). D* Lite searches backwards from the fixed goal to the moving robot and keeps
+its g / rhs values between plans, so after the belief changes near the robot only the part of the
+search those changes affect is redone.
+
+Use, as in the replanning simulator::
+
+    planner = DStarLite(belief, goal)          # belief: (H, W) bool, True = obstacle
+    path = planner.plan(robot)                 # first plan: a full backward search
+    ...                                        # robot drives, senses; belief changes
+    planner.update_belief(belief)              # or update_cells(cells, values)
+    path = planner.plan(robot)                 # replan from where the robot now stands
+
+``plan(cell)`` moves the robot there first (``move_to``); the key modifier km is updated lazily, as
+in the paper, so calling ``move_to`` on every step costs nothing. Changes may be batched: any
+number of moves and cell changes between two plans give the same cost as planning from scratch.
+
+Results: every plan's cost equals A*'s on the same belief (tested to 1e-9); the path may differ
+where several paths have the same cost: D* Lite walks from the robot to the neighbour with the
+smallest ``c(u, v) + g(v)`` (first in A*'s neighbour order on ties), while A* returns the path its
+tie-break (deeper node first) reaches first.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from planning import _dstar_kernels as _dk
+from planning._astar_kernels import BLOCKED, HEURISTIC_OCTILE, _heuristic
+from planning.astar import Cell, SearchResult, _check_cell, _check_grid, _prepare_cost
+
+__all__ = ["DStarLite", "warmup"]
+
+_NO_COST = np.ones(1, np.float64)
+
+
+class DStarLite:
+    """Incremental planner from a moving robot to a fixed ``goal`` on an obstacle belief.
+
+    occupied: bool (rows, cols), True = obstacle; copied (the planner keeps its own belief,
+        changed only through ``update_cells`` / ``update_belief``).
+    goal: (row, col). corner_cutting, cell_cost: as in `planning.astar.astar`.
+    Raises ValueError for a bad grid, a goal outside the grid or on an obstacle, or a bad
+    ``cell_cost``.
+
+    Stats: ``last_expansions`` (cells expanded by the latest plan), ``total_expansions``,
+    ``plans`` (number of plans so far).
+    """
+
+    def __init__(
+        self,
+        occupied: np.ndarray,
+        goal: Sequence[int],
+        *,
+        corner_cutting: bool = True,
+        cell_cost: np.ndarray | None = None,
+    ) -> None:
+        occ = _check_grid(occupied)
+        self._goal = _check_cell(goal, "goal", occ)
+        cost_flat, self._h_scale = _prepare_cost(cell_cost, occ.shape)
+        self._has_cost = cost_flat is not None
+        self._cost = cost_flat if cost_flat is not None else _NO_COST
+        self._corner_cutting = bool(corner_cutting)
+        self._shape: tuple[int, int] = (int(occ.shape[0]), int(occ.shape[1]))
+        rows, cols = self._shape
+        self._width = cols + 2
+        state = np.full((rows + 2, self._width), BLOCKED, dtype=np.uint8)
+        np.multiply(occ, BLOCKED, out=state[1:-1, 1:-1], dtype=np.uint8, casting="unsafe")
+        self._state2d = state
+        self._state = state.reshape(-1)
+        n = self._state.size
+        self._g = np.full(n, np.inf)
+        self._rhs = np.full(n, np.inf)
+        self._hk1 = np.empty(n, np.float64)
+        self._hk2 = np.empty(n, np.float64)
+        self._hnode = np.empty(n, np.int32)
+        self._pos = np.full(n, _dk.NOT_IN_HEAP, np.int32)
+        self._mark = np.zeros(n, np.uint8)
+        self._goal_flat = self._flat(self._goal)
+        self._rhs[self._goal_flat] = 0.0
+        # The paper inserts the goal with key [h(start, goal); 0]; the robot is not known yet,
+        # and any lower bound is a valid key (a stale key is re-keyed when it reaches the top).
+        self._size = 0
+        self._size = int(
+            _dk._update_vertex(
+                self._g,
+                self._rhs,
+                self._hk1,
+                self._hk2,
+                self._hnode,
+                self._pos,
+                self._size,
+                self._goal_flat,
+                -1,
+                0.0,
+                self._width,
+                self._h_scale,
+            )
+        )
+        self._km = 0.0
+        self._robot: Cell | None = None  # where the robot is (move_to)
+        self._last: Cell | None = None  # the paper's s_last: the robot when km was last updated
+        self.last_expansions = 0
+        self.total_expansions = 0
+        self.plans = 0
+
+    # -- properties ---------------------------------------------------------------------------
+
+    @property
+    def goal(self) -> Cell:
+        return self._goal
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self._shape
+
+    @property
+    def occupied(self) -> np.ndarray:
+        """The planner's belief, (rows, cols) bool (a copy)."""
+        return self._state2d[1:-1, 1:-1] == BLOCKED
+
+    # -- robot and belief ---------------------------------------------------------------------
+
+    def move_to(self, cell: Sequence[int]) -> None:
+        """The robot now stands on ``cell`` (row, col); any jump is allowed. ValueError if the
+        cell is outside the grid (an obstacle under the robot is refused by `plan`)."""
+        self._robot = self._check_inside(cell, "robot cell")
+
+    def update_cells(self, cells: np.ndarray | Sequence[Sequence[int]], occupied) -> int:
+        """Set belief cells: ``cells`` (k, 2) int (row, col), ``occupied`` a bool or (k,) bools.
+
+        Returns how many cells actually changed. Later entries win for repeated cells.
+        ValueError for a cell outside the grid or mismatched shapes.
+        """
+        arr = np.asarray(cells)
+        if arr.size == 0:
+            return 0
+        if arr.ndim != 2 or arr.shape[1] != 2 or arr.dtype.kind not in "iu":
+            raise ValueError(
+                f"cells must be a (k, 2) int array of (row, col), got {arr.shape} {arr.dtype}"
+            )
+        arr = arr.astype(np.int64)
+        rows, cols = self._shape
+        bad = (arr[:, 0] < 0) | (arr[:, 0] >= rows) | (arr[:, 1] < 0) | (arr[:, 1] >= cols)
+        if bad.any():
+            cell = tuple(arr[int(np.argmax(bad))].tolist())
+            raise ValueError(f"cell {cell} is outside the grid of shape {self._shape}")
+        values = np.asarray(occupied)
+        if values.dtype != np.bool_:
+            raise ValueError(f"occupied must be bool, got dtype {values.dtype}")
+        values = np.broadcast_to(values, (len(arr),)) if values.ndim == 0 else values
+        if values.shape != (len(arr),):
+            raise ValueError(f"occupied has shape {values.shape}, expected ({len(arr)},)")
+        flat = (arr[:, 0] + 1) * self._width + arr[:, 1] + 1
+        return self._apply(flat, np.ascontiguousarray(values))
+
+    def update_belief(self, occupied: np.ndarray) -> int:
+        """Replace the belief by ``occupied`` ((rows, cols) bool); returns the cells changed."""
+        occ = _check_grid(occupied)
+        if occ.shape != self._shape:
+            raise ValueError(f"belief shape {occ.shape} != planner shape {self._shape}")
+        changed = np.argwhere(occ != (self._state2d[1:-1, 1:-1] == BLOCKED))
+        if len(changed) == 0:
+            return 0
+        flat = (changed[:, 0] + 1) * self._width + changed[:, 1] + 1
+        return self._apply(flat.astype(np.int64), occ[changed[:, 0], changed[:, 1]].copy())
+
+    # -- planning -----------------------------------------------------------------------------
+
+    def plan(self, start: Sequence[int] | None = None) -> list[Cell] | None:
+        """Optimal path from the robot (``start``, or the last ``move_to`` cell) to the goal on the
+        current belief: cells start..goal inclusive, ``[start]`` at the goal, None if unreachable.
+
+        ValueError if no robot cell is known, or it or the goal is outside the grid or occupied.
+        """
+        return self.search(start).path
+
+    def search(self, start: Sequence[int] | None = None) -> SearchResult:
+        """Like `plan`, with the path cost (``inf`` when unreachable) and this plan's expansions."""
+        if start is not None:
+            self.move_to(start)
+        if self._robot is None:
+            raise ValueError("no robot cell: pass start or call move_to first")
+        occ = self._state2d[1:-1, 1:-1]  # uint8 view, nonzero (BLOCKED) = obstacle
+        robot = _check_cell(self._robot, "start", occ)
+        _check_cell(self._goal, "goal", occ)
+        self._sync_km()
+        s = self._flat(robot)
+        self._size, expansions = _dk.compute_shortest_path(
+            self._state,
+            self._cost,
+            self._has_cost,
+            self._width,
+            self._g,
+            self._rhs,
+            self._hk1,
+            self._hk2,
+            self._hnode,
+            self._pos,
+            self._size,
+            s,
+            self._goal_flat,
+            self._km,
+            self._corner_cutting,
+            self._h_scale,
+        )
+        self._size = int(self._size)
+        self.last_expansions = int(expansions)
+        self.total_expansions += self.last_expansions
+        self.plans += 1
+        cost = float(self._rhs[s])
+        if not math.isfinite(cost):
+            return SearchResult(path=None, cost=math.inf, expansions=self.last_expansions)
+        flat = _dk.extract_path(
+            self._state,
+            self._cost,
+            self._has_cost,
+            self._width,
+            self._g,
+            s,
+            self._goal_flat,
+            self._corner_cutting,
+        )
+        if flat.size == 0:  # cannot happen after a finished search: a bug, not bad input
+            raise RuntimeError(f"D* Lite could not follow its g values from {robot}")
+        r, c = np.divmod(flat, self._width)
+        path = list(zip((r - 1).tolist(), (c - 1).tolist(), strict=True))
+        return SearchResult(path=path, cost=cost, expansions=self.last_expansions)
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _flat(self, cell: Cell) -> int:
+        return (cell[0] + 1) * self._width + cell[1] + 1
+
+    def _check_inside(self, cell: Sequence[int], name: str) -> Cell:
+        # astar's check on an all-free (zero-stride) grid: bounds and type only, same messages.
+        return _check_cell(cell, name, np.broadcast_to(False, self._shape))
+
+    def _sync_km(self) -> None:
+        """The paper's km += h(s_last, s_start); s_last = s_start, done before keys are made."""
+        if self._robot is None:
+            return
+        if self._last is not None and self._robot != self._last:
+            dr = self._robot[0] - self._last[0]
+            dc = self._robot[1] - self._last[1]
+            self._km += float(_heuristic(HEURISTIC_OCTILE, self._h_scale, dr, dc))
+        self._last = self._robot
+
+    def _apply(self, flat: np.ndarray, blocked: np.ndarray) -> int:
+        self._sync_km()
+        s = -1 if self._robot is None else self._flat(self._robot)
+        self._size, flipped = _dk.update_cells(
+            self._state,
+            self._cost,
+            self._has_cost,
+            self._width,
+            self._g,
+            self._rhs,
+            self._hk1,
+            self._hk2,
+            self._hnode,
+            self._pos,
+            self._size,
+            flat,
+            blocked,
+            self._mark,
+            s,
+            self._goal_flat,
+            self._km,
+            self._corner_cutting,
+            self._h_scale,
+        )
+        self._size = int(self._size)
+        return int(flipped)
+
+
+def warmup() -> None:
+    """Compile (or load from numba's cache) the kernels on a tiny problem."""
+    occ = np.zeros((4, 4), dtype=bool)
+    occ[1, 1:3] = True
+    for cc, cost in ((True, None), (False, np.ones((4, 4), np.float32))):
+        planner = DStarLite(occ, (3, 3), corner_cutting=cc, cell_cost=cost)
+        planner.plan((0, 0))
+        planner.update_cells([(2, 2)], True)
+        planner.plan((0, 1))

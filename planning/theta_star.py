@@ -1,0 +1,127 @@
+"""Theta* (Nash, Daniel, Koenig & Felner 2007): any-angle paths on A*'s occupancy grid.
+
+Theta* is A* on the 8-connected grid of `planning.astar` (same cells, neighbour order and
+``corner_cutting`` rule) where a cell may take its parent's parent as its own parent when the two
+see each other, so a path is a list of waypoints joined by straight segments between cell centres
+rather than a chain of unit moves. Lengths are Euclidean, in cells. There is no ``cell_cost``: a
+segment's cost would have to integrate the cost field along it (Field D*-like), which the
+occupancy planner does not need.
+
+Line of sight (`line_of_sight`) is an exact supercover walk: a segment is clear when every cell
+whose interior it crosses is free; where it passes exactly through a grid corner, the two cells it
+only touches there follow A*'s diagonal rule (ignored with ``corner_cutting``, required free
+without). Between 8-adjacent cells it is therefore exactly A*'s move rule, and every segment of a
+Theta* path passes it.
+
+Heuristic: Euclidean (octile overestimates straight segments). Closed cells are reopened when a
+shorter path reaches them, which keeps the length never above the 8-connected A* cost (plain
+Theta* does not promise that; the reopening rarely fires).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from planning import _theta_kernels as _tk
+from planning._astar_kernels import BLOCKED
+from planning.astar import Cell, _check_cell, _check_grid
+
+__all__ = ["ThetaStarResult", "theta_star", "line_of_sight", "path_length", "warmup"]
+
+
+@dataclass(frozen=True)
+class ThetaStarResult:
+    """Outcome of one Theta* search.
+
+    waypoints: cells start..goal inclusive, consecutive ones joined by a clear straight segment
+        between cell centres; None when the goal is unreachable (``[start]`` at the goal).
+    length: Euclidean length of the polyline in cells (inf when unreachable).
+    expansions: cells taken off the open list (the goal included when reached).
+    """
+
+    waypoints: list[Cell] | None
+    length: float
+    expansions: int
+
+
+def _padded_state(occ: np.ndarray) -> tuple[np.ndarray, int]:
+    rows, cols = occ.shape
+    width = cols + 2
+    state = np.full((rows + 2, width), BLOCKED, dtype=np.uint8)
+    np.multiply(occ, BLOCKED, out=state[1:-1, 1:-1], dtype=np.uint8, casting="unsafe")
+    return state.reshape(-1), width
+
+
+def theta_star(
+    occupied: np.ndarray,
+    start: Sequence[int],
+    goal: Sequence[int],
+    *,
+    corner_cutting: bool = True,
+) -> ThetaStarResult:
+    """Any-angle path from ``start`` to ``goal`` (row, col) on ``occupied`` ((rows, cols) bool,
+    True = obstacle). ValueError for a bad grid or a start/goal outside it or on an obstacle
+    (the messages of `planning.astar.astar`)."""
+    occ = _check_grid(occupied)
+    s = _check_cell(start, "start", occ)
+    t = _check_cell(goal, "goal", occ)
+    if s == t:
+        return ThetaStarResult(waypoints=[s], length=0.0, expansions=0)
+    state, width = _padded_state(occ)
+    _, expansions, flat = _tk.search(
+        state,
+        width,
+        (s[0] + 1) * width + s[1] + 1,
+        (t[0] + 1) * width + t[1] + 1,
+        bool(corner_cutting),
+    )
+    if flat.size == 0:
+        return ThetaStarResult(waypoints=None, length=math.inf, expansions=int(expansions))
+    r, c = np.divmod(flat, width)
+    waypoints = list(zip((r - 1).tolist(), (c - 1).tolist(), strict=True))
+    return ThetaStarResult(
+        waypoints=waypoints, length=path_length(waypoints), expansions=int(expansions)
+    )
+
+
+def path_length(waypoints: Sequence[Sequence[int]]) -> float:
+    """Euclidean length (cells) of the polyline through the cell centres ``waypoints``."""
+    pts = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
+    if len(pts) < 2:
+        return 0.0
+    total = 0.0
+    for x in np.hypot(*np.diff(pts, axis=0).T).tolist():  # left to right, as the search sums g
+        total += x
+    return total
+
+
+def line_of_sight(
+    occupied: np.ndarray, a: Sequence[int], b: Sequence[int], *, corner_cutting: bool = True
+) -> bool:
+    """Is the straight segment between the centres of cells ``a`` and ``b`` clear (see the module
+    docstring)? Both end cells must be free too. ValueError for a cell outside the grid."""
+    occ = _check_grid(occupied)
+    free = np.broadcast_to(False, occ.shape)  # bounds/type check only; obstacles are the answer
+    a = _check_cell(a, "a", free)
+    b = _check_cell(b, "b", free)
+    rows, cols = occ.shape
+    # Only the bounding box of the segment matters: pad just that window.
+    r0, r1 = min(a[0], b[0]), max(a[0], b[0])
+    c0, c1 = min(a[1], b[1]), max(a[1], b[1])
+    state, width = _padded_state(np.ascontiguousarray(occ[r0 : r1 + 1, c0 : c1 + 1]))
+    fa = (a[0] - r0 + 1) * width + a[1] - c0 + 1
+    fb = (b[0] - r0 + 1) * width + b[1] - c0 + 1
+    return bool(_tk.line_of_sight(state, width, fa, fb, bool(corner_cutting)))
+
+
+def warmup() -> None:
+    """Compile (or load from numba's cache) the kernels on a tiny grid."""
+    occ = np.zeros((4, 4), dtype=bool)
+    occ[1, 1:3] = True
+    theta_star(occ, (0, 0), (3, 3))
+    theta_star(occ, (0, 0), (3, 3), corner_cutting=False)
+    line_of_sight(occ, (0, 0), (3, 3))

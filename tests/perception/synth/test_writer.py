@@ -1,0 +1,218 @@
+"""The synthetic data set writer: layout, round trip through perception.io, determinism,
+resumability and the ``imagine synth`` command (toy world, few frames, small sensors)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from perception.grid import GridSpec
+from perception.io import (
+    Sequence,
+    read_calib,
+    read_labels,
+    read_poses,
+    read_scan,
+    read_times,
+    read_voxel_bits,
+    read_voxel_labels,
+    velo_poses,
+)
+from perception.render import read_bev_png
+from perception.synth.lidar import LidarConfig, MeshScene, simulate_scan
+from perception.synth.stereo import StereoConfig, kitti_calib, render_stereo
+from perception.synth.voxels import VoxelGTConfig, to_world_scan, voxel_ground_truth, window_frames
+from perception.synth.writer import (
+    SynthConfig,
+    generate,
+    generate_sequence,
+    parse_sequences,
+    preset_for_sequence,
+    sequence_rng,
+)
+from service.cli import main
+from tests.perception.synth.toyworld import ToyWorld
+
+CAM = StereoConfig(width=160, height=48, fx=144.0, fy=144.0, cx=80.0, cy=24.0,
+                   p1_tx=-144.0 * 0.537, p2_tx=144.0 * 0.0622, p3_tx=-144.0 * 0.4706)  # fmt: skip
+CFG = SynthConfig(
+    frames_per_sequence=11,
+    preset="suburb",
+    seed=3,
+    lidar=LidarConfig(azimuth_steps=128),
+    camera=CAM,
+    voxel=VoxelGTConfig(window_m=12.0),
+    speed_mps=(7.0, 9.0),
+)
+
+
+def toy_world(preset: str, seed: int, size_m: float) -> ToyWorld:
+    return ToyWorld()
+
+
+def all_files(root: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("synth")
+    generate(out, CFG, [4], make_world=toy_world, show_progress=False)
+    return out
+
+
+def test_layout_and_round_trip(written: Path) -> None:
+    d = written / "sequences" / "04"
+    n = CFG.frames_per_sequence
+    assert sorted(p.name for p in (d / "velodyne").iterdir()) == [f"{i:06d}.bin" for i in range(n)]
+    assert sorted(p.name for p in (d / "labels").iterdir()) == [f"{i:06d}.label" for i in range(n)]
+    vox = sorted(p.name for p in (d / "voxels").iterdir())
+    assert vox == sorted(
+        f"{i:06d}.{e}" for i in (0, 5, 10) for e in ("bin", "label", "invalid", "occluded")
+    )
+    for sub in ("image_2", "image_3", "disparity", "semantic_2"):
+        assert sorted(p.name for p in (d / sub).iterdir()) == [
+            "000000.png",
+            "000005.png",
+            "000010.png",
+        ]
+    assert sorted(p.name for p in (d / "bev_truth").iterdir()) == sorted(
+        f"{i:06d}.{e}" for i in (0, 5, 10) for e in ("npz", "png")
+    )
+    seq = Sequence(written, 4)
+    assert seq.frames == tuple(range(n)) and seq.voxel_frames == (0, 5, 10)
+    assert seq.image_size == (CAM.width, CAM.height)
+
+    # scans and labels read back bit-exactly what the simulator makes for that frame
+    world = ToyWorld()
+    cfg_rng = sequence_rng(CFG.seed, 4, 3)
+    speed = float(cfg_rng.uniform(*CFG.speed_mps))
+    poses = world.drive(n, cfg_rng, speed_mps=speed, dt=0.1)
+    scene = MeshScene(world.mesh)
+    scans = [
+        simulate_scan(scene, poses[f], CFG.lidar, sequence_rng(CFG.seed, 4, 1, f)) for f in range(n)
+    ]
+    for f in (0, 7):
+        np.testing.assert_array_equal(read_scan(d / "velodyne" / f"{f:06d}.bin"), scans[f].points)
+        np.testing.assert_array_equal(read_labels(d / "labels" / f"{f:06d}.label"), scans[f].labels)
+
+    # calib, poses (cam0, relative to frame 0), times
+    calib = read_calib(d / "calib.txt")
+    assert calib == kitti_calib(CAM)
+    cam = read_poses(d / "poses.txt")
+    np.testing.assert_allclose(cam[0], np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(velo_poses(cam, calib), np.linalg.inv(poses[0]) @ poses, atol=1e-9)
+    np.testing.assert_allclose(read_times(d / "times.txt"), np.arange(n) * 0.1, atol=1e-9)
+
+    # voxel files: exactly the ground truth computed from the same scans
+    v = 5
+    frames = window_frames(poses[:, :3, 3], v, CFG.voxel)
+    ws = [to_world_scan(scans[j].points, scans[j].labels, poses[j], CFG.voxel) for j in frames]
+    gt = voxel_ground_truth(scans[v].points, poses[v], ws, CFG.voxel)
+    np.testing.assert_array_equal(read_voxel_labels(d / "voxels" / "000005.label"), gt.label)
+    for ext in ("bin", "invalid", "occluded"):
+        np.testing.assert_array_equal(
+            read_voxel_bits(d / "voxels" / f"000005.{ext}"), getattr(gt, ext)
+        )
+    np.testing.assert_array_equal(seq.voxel_labels(v), gt.label)
+
+    # stereo: images, KITTI uint16 disparity, uint16 semantics of the left view
+    frame = render_stereo(scene, poses[v], CAM, sequence_rng(CFG.seed, 4, 2, v), calib)
+    np.testing.assert_array_equal(seq.image(v, 2), frame.left)
+    np.testing.assert_array_equal(seq.image(v, 3), frame.right)
+    disp = cv2.imread(str(d / "disparity" / "000005.png"), cv2.IMREAD_UNCHANGED)
+    assert disp.dtype == np.uint16
+    np.testing.assert_array_equal(disp, np.rint(frame.disparity * 256).astype(np.uint16))
+    sem = cv2.imread(str(d / "semantic_2" / "000005.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(sem, frame.semantic)
+
+    # world-truth BEV and its preview
+    classes = np.load(d / "bev_truth" / "000005.npz")["classes"]
+    np.testing.assert_array_equal(classes, world.truth_bev(poses[v], CFG.bev_grid))
+    assert classes.shape == GridSpec().shape and classes.dtype == np.uint8
+    png_classes, _ = read_bev_png(d / "bev_truth" / "000005.png")
+    np.testing.assert_array_equal(png_classes, classes)
+    manifest = json.loads((d / "synth.json").read_text())
+    assert manifest["sequence"] == 4 and manifest["preset"] == "suburb"
+    assert manifest["config"]["lidar"]["azimuth_steps"] == 128
+
+
+def test_deterministic_for_a_seed(tmp_path: Path, written: Path) -> None:
+    generate(tmp_path / "a", CFG, [4], make_world=toy_world, show_progress=False)
+    assert all_files(tmp_path / "a") == all_files(written)
+    other = dataclasses.replace(CFG, seed=4)
+    generate(tmp_path / "b", other, [4], make_world=toy_world, show_progress=False)
+    a, b = all_files(tmp_path / "a"), all_files(tmp_path / "b")
+    assert a.keys() == b.keys()
+    assert a["sequences/04/velodyne/000003.bin"] != b["sequences/04/velodyne/000003.bin"]
+
+
+def test_resume_rewrites_only_what_is_missing(tmp_path: Path, written: Path) -> None:
+    out = tmp_path / "r"
+    generate(out, CFG, [4], make_world=toy_world, show_progress=False)
+    d = out / "sequences" / "04"
+    for rel in (
+        "velodyne/000006.bin",
+        "voxels/000005.label",
+        "image_3/000010.png",
+        "bev_truth/000000.npz",
+    ):
+        (d / rel).unlink()
+    rep = generate_sequence(out, 4, CFG, make_world=toy_world)
+    assert (rep.scans_written, rep.voxel_frames_written, rep.stereo_written, rep.bev_written) == (
+        1,
+        1,
+        1,
+        1,
+    )
+    assert all_files(out) == all_files(written)
+    again = generate_sequence(out, 4, CFG, make_world=toy_world)
+    assert (
+        again.scans_written,
+        again.voxel_frames_written,
+        again.stereo_written,
+        again.bev_written,
+    ) == (0, 0, 0, 0)
+    # other settings in the same folder are refused, naming the manifest
+    with pytest.raises(ValueError, match="synth.json"):
+        generate_sequence(out, 4, dataclasses.replace(CFG, seed=9), make_world=toy_world)
+
+
+def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
+    cfg = dataclasses.replace(CFG, frames_per_sequence=3, stereo=False)
+    generate(tmp_path / "s", cfg, [1, 2], make_world=toy_world, show_progress=False)
+    generate(tmp_path / "p", cfg, [1, 2], jobs=2, make_world=toy_world, show_progress=False)
+    assert all_files(tmp_path / "s") == all_files(tmp_path / "p")
+    assert not (tmp_path / "p" / "sequences" / "01" / "image_2").exists()
+
+
+def test_sequence_parsing_and_presets() -> None:
+    assert parse_sequences("00-10") == list(range(11))
+    assert parse_sequences("3") == [3]
+    assert parse_sequences("0,2,5-7,2") == [0, 2, 5, 6, 7]
+    for bad in ("a-b", "5-2", "", "100"):
+        with pytest.raises(ValueError, match="--sequences"):
+            parse_sequences(bad)
+    mixed = [preset_for_sequence(s, "mixed") for s in range(11)]
+    assert mixed[10] == "suburb"
+    assert set(mixed[:10]) == {"suburb", "downtown", "residential"}
+    assert mixed[0] == mixed[3] and mixed[0] != mixed[1]
+    assert preset_for_sequence(10, "downtown") == "downtown"
+
+
+def test_cli_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["synth", "--out", str(tmp_path), "--sequences", "x"]) == 2
+    assert "--sequences" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path), "--jobs", "0"]) == 2
+    assert "--jobs" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path), "--frames-per-sequence", "0"]) == 2
+    assert "frames_per_sequence" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["synth", "--out", str(tmp_path), "--preset", "moon"])
