@@ -13,8 +13,10 @@ changed since its last plan (`update_belief`) and replans; the two costs must ag
 Times include each planner's own input handling (D* Lite's belief diff and repair, A*'s grid
 padding). Numba compile time is excluded (warm-up first).
 
-Prints per map size: the first plan, then per-replan expansions and milliseconds (median and
-total over all replans of all trials) for both, as a Markdown table.
+Planners: A* from scratch, D* Lite with its default key order ("deep": A*'s tie-break) and with
+the paper's keys. Prints per map size: the first plan, then per-replan expansions and
+milliseconds (median and total over all replans of all drives), as a Markdown table. Each plan
+is timed --reps times and the fastest kept (D* Lite on copies of its state).
 """
 
 from __future__ import annotations
@@ -128,8 +130,8 @@ def urban_map(rows: int, cols: int, rng: np.random.Generator) -> np.ndarray:
         for lo, hi in bands:
             lo, hi = max(0, lo - 3), min(n, hi + 3)
             for o0, o1 in other:
-                if rng.random() < 0.2:
-                    at = int(rng.integers(o0 + 3, max(o0 + 4, o1 - 3)))
+                if o1 - o0 >= 8 and rng.random() < 0.2:
+                    at = int(rng.integers(o0 + 3, o1 - 3))
                     if bands is road_r:
                         occ[lo:hi, at] = True
                     else:
@@ -159,29 +161,49 @@ class Log:
     ms: list[float] = field(default_factory=list)
 
 
-def drive(gt: np.ndarray, start: Cell, goal: Cell, budget: int) -> tuple[Log, Log, int, bool]:
-    """One drive; returns (A* log, D* Lite log, moves, reached)."""
+PLANNERS = ("A*", "D* Lite", "D* Lite (paper keys)")
+
+
+def drive(
+    gt: np.ndarray, start: Cell, goal: Cell, budget: int, reps: int
+) -> tuple[dict[str, Log], int, bool]:
+    """One drive; returns (log per planner, moves, reached).
+
+    Each plan is timed ``reps`` times and the fastest kept (the machine is shared); D* Lite is
+    timed on copies of its state, so every repetition does the same work.
+    """
     belief = np.zeros_like(gt)
-    a_log, d_log = Log(), Log()
+    logs = {name: Log() for name in PLANNERS}
     pos = start
     sense(gt, belief, pos, SENSOR_RANGE)
-    planner = DStarLite(belief, goal)
+    planners = {
+        "D* Lite": DStarLite(belief, goal, keys="deep"),
+        "D* Lite (paper keys)": DStarLite(belief, goal, keys="paper"),
+    }
 
     def plan_both() -> list[Cell] | None:
-        t0 = time.perf_counter()
-        ref = astar_search(belief, pos, goal)
-        t1 = time.perf_counter()
-        planner.update_belief(belief)
-        got = planner.search(pos)
-        t2 = time.perf_counter()
-        a_log.expansions.append(ref.expansions)
-        a_log.ms.append(1e3 * (t1 - t0))
-        d_log.expansions.append(got.expansions)
-        d_log.ms.append(1e3 * (t2 - t1))
-        if (ref.path is None) != (got.path is None) or (
-            ref.path is not None and abs(ref.cost - got.cost) > 1e-9 * max(1.0, ref.cost)
-        ):
-            raise AssertionError(f"D* Lite cost {got.cost} != A* cost {ref.cost} at {pos}")
+        best = np.inf
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            ref = astar_search(belief, pos, goal)
+            best = min(best, time.perf_counter() - t0)
+        logs["A*"].expansions.append(ref.expansions)
+        logs["A*"].ms.append(1e3 * best)
+        for name, planner in planners.items():
+            best = np.inf
+            for _ in range(reps):
+                trial = planner.copy()
+                t0 = time.perf_counter()
+                trial.update_belief(belief)
+                got = trial.search(pos)
+                best = min(best, time.perf_counter() - t0)
+            planners[name] = trial
+            logs[name].expansions.append(got.expansions)
+            logs[name].ms.append(1e3 * best)
+            if (ref.path is None) != (got.path is None) or (
+                ref.path is not None and abs(ref.cost - got.cost) > 1e-9 * max(1.0, ref.cost)
+            ):
+                raise AssertionError(f"{name} cost {got.cost} != A* cost {ref.cost} at {pos}")
         return ref.path
 
     path = plan_both()
@@ -200,35 +222,35 @@ def drive(gt: np.ndarray, start: Cell, goal: Cell, budget: int) -> tuple[Log, Lo
         idx += 1
         pos = path[idx]
         moves += 1
-    return a_log, d_log, moves, pos == goal
+    return logs, moves, pos == goal
 
 
-def summarize(name: str, logs: list[tuple[Log, Log]]) -> list[str]:
-    first_a = [a.expansions[0] for a, _ in logs]
-    first_d = [d.expansions[0] for _, d in logs]
-    first_am = [a.ms[0] for a, _ in logs]
-    first_dm = [d.ms[0] for _, d in logs]
-    rep_a = [x for a, _ in logs for x in a.expansions[1:]]
-    rep_d = [x for _, d in logs for x in d.expansions[1:]]
-    rep_am = [x for a, _ in logs for x in a.ms[1:]]
-    rep_dm = [x for _, d in logs for x in d.ms[1:]]
-    ratio = [d / a for a, d in zip(rep_a, rep_d, strict=True) if a > 0]
+def summarize(name: str, drives: list[dict[str, Log]]) -> list[str]:
+    """Markdown rows: first plan (median over drives), replans (median and total)."""
     med = statistics.median
-    rows = [
-        f"| {name} | first plan (median of {len(logs)}) | {med(first_a):,.0f} | "
-        f"{med(first_d):,.0f} | {med(first_am):.2f} | {med(first_dm):.2f} |",
-    ]
-    if rep_a:
-        rows += [
-            f"| {name} | replan, median of {len(rep_a)} | {med(rep_a):,.0f} | {med(rep_d):,.0f} | "
-            f"{med(rep_am):.3f} | {med(rep_dm):.3f} |",
-            f"| {name} | replans, total | {sum(rep_a):,} | {sum(rep_d):,} | {sum(rep_am):.1f} | "
-            f"{sum(rep_dm):.1f} |",
-            f"| {name} | replan D*/A* expansions, median (p10-p90) | | "
-            f"{med(ratio):.3f} ({np.percentile(ratio, 10):.3f}-{np.percentile(ratio, 90):.3f})"
-            " | | |",
-        ]
-    return rows
+    out = []
+    first = {p: [d[p].expansions[0] for d in drives] for p in PLANNERS}
+    first_ms = {p: [d[p].ms[0] for d in drives] for p in PLANNERS}
+    cells = " | ".join(f"{med(first[p]):,.0f} | {med(first_ms[p]):.2f}" for p in PLANNERS)
+    out.append(f"| {name} | first plan, median of {len(drives)} | {cells} |")
+    rep = {p: [x for d in drives for x in d[p].expansions[1:]] for p in PLANNERS}
+    rep_ms = {p: [x for d in drives for x in d[p].ms[1:]] for p in PLANNERS}
+    n = len(rep["A*"])
+    if n == 0:
+        return out
+    cells = " | ".join(f"{med(rep[p]):,.0f} | {med(rep_ms[p]):.3f}" for p in PLANNERS)
+    out.append(f"| {name} | replan, median of {n} | {cells} |")
+    cells = " | ".join(f"{sum(rep[p]):,} | {sum(rep_ms[p]):.1f}" for p in PLANNERS)
+    out.append(f"| {name} | replans, total | {cells} |")
+    for p in PLANNERS[1:]:
+        r = np.array([d / a for a, d in zip(rep["A*"], rep[p], strict=True) if a > 0])
+        t = np.array(rep_ms[p]) / np.array(rep_ms["A*"])
+        out.append(
+            f"| {name} | {p} / A* per replan: expansions, ms (median; p10-p90) | "
+            f"{np.median(r):.3f} ({np.percentile(r, 10):.3f}-{np.percentile(r, 90):.3f}) | | "
+            f"{np.median(t):.2f} ({np.percentile(t, 10):.2f}-{np.percentile(t, 90):.2f}) | | | |"
+        )
+    return out
 
 
 def main() -> int:
@@ -236,14 +258,13 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=10, help="maps (drives) per size")
     ap.add_argument("--seed", type=int, default=0, help="seed of the map generator")
     ap.add_argument("--sizes", nargs="+", default=["175x145", "256x256"], help="ROWSxCOLS maps")
+    ap.add_argument("--reps", type=int, default=3, help="timings per plan (fastest kept)")
     args = ap.parse_args()
     astar_warmup()
     dstar_warmup()
     rng = np.random.default_rng(args.seed)
-    table = [
-        "| map | plans | A* expansions | D* Lite expansions | A* ms | D* Lite ms |",
-        "|---|---|---|---|---|---|",
-    ]
+    head = " | ".join(f"{p} expansions | {p} ms" for p in PLANNERS)
+    table = [f"| map | plans | {head} |", "|---|---|" + "---|" * (2 * len(PLANNERS))]
     for size in args.sizes:
         rows, cols = (int(x) for x in size.lower().split("x"))
         logs = []
@@ -251,9 +272,9 @@ def main() -> int:
         for _ in range(args.trials):
             gt = urban_map(rows, cols, rng)
             start, goal = far_apart(gt)
-            a_log, d_log, moves, reached = drive(gt, start, goal, 20 * (rows + cols))
-            logs.append((a_log, d_log))
-            drive_stats.append((moves, len(a_log.ms) - 1, reached))
+            log, moves, reached = drive(gt, start, goal, 20 * (rows + cols), args.reps)
+            logs.append(log)
+            drive_stats.append((moves, len(log["A*"].ms) - 1, reached))
         table += summarize(f"{rows}x{cols}", logs)
         moves = [m for m, _, _ in drive_stats]
         replans = [r for _, r, _ in drive_stats]

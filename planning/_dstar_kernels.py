@@ -13,8 +13,20 @@ unreachable). The priority queue is an indexed 4-ary min-heap over lexicographic
 paper's U.Update / U.Remove are O(log n) in place and the heap never holds more than one entry
 per cell. The heap size is passed in and returned (numba functions cannot mutate a python int).
 
-Keys are compared exactly; only the loop's stopping test has a tolerance (`TOL_REL`), see
-`compute_shortest_path`.
+Two key orders (`mode`), both with k1 = min(g, rhs) + h(robot, s) + km:
+
+- KEYS_PAPER: the paper's key [k1; min(g, rhs)], ties on k1 to the smaller g. On a grid the
+  octile heuristic is exact in open space, so a whole band of cells shares the robot's k1; this
+  order must expand all of it before it may stop (as A* without a tie-break would).
+- KEYS_DEEP (default): one scalar, k2 = 0. Over/consistent cells get k1 - TIE_EPS * min(g, rhs),
+  A*'s tie-break (deeper, i.e. nearer the robot, first); underconsistent cells get
+  k1 - UNDER_MARGIN * k1, so they come before every over/consistent cell with the same k1. That
+  last rule is what the paper's k2 is for: an underconsistent cell (g too low, e.g. just behind a
+  new obstacle) whose k1 ties with the robot's may be what the robot's rhs rests on, and must be
+  expanded before the loop stops. Among overconsistent cells the order does not matter for
+  correctness: if rhs(robot) is above optimal, the optimal path holds an overconsistent cell
+  whose k1 is strictly below the robot's. The tie-break biases keys by at most TIE_EPS relative,
+  the same bound as A*'s (exact on the unit-cost grid, where distinct costs differ by far more).
 """
 
 from __future__ import annotations
@@ -22,14 +34,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from planning._astar_kernels import BLOCKED, HEURISTIC_OCTILE, SQRT2, _heuristic
+from planning._astar_kernels import BLOCKED, HEURISTIC_OCTILE, SQRT2, TIE_EPS, _heuristic
 
 ARITY = 4
 NOT_IN_HEAP = -1
 INF = np.inf
 
-# The stopping test of ComputeShortestPath compares the top key with the start's key. Costs are
-# sums of floats, so two keys that are equal in exact arithmetic (everywhere on a grid: the
+KEYS_PAPER = 0
+KEYS_DEEP = 1
+# Larger than TIE_EPS (the robot's own key is lowered by TIE_EPS * g <= TIE_EPS * k1) plus float
+# rounding, so an underconsistent cell whose k1 equals the robot's always sorts first.
+UNDER_MARGIN = 4.0 * TIE_EPS
+
+# KEYS_PAPER: the stopping test of ComputeShortestPath compares the top key with the start's key.
+# Costs are sums of floats, so two keys that are equal in exact arithmetic (everywhere on a grid: the
 # octile heuristic is exact in open space) can come out one ulp apart, and a cell that must be
 # expanded first could be left in the queue with a key an ulp above the start's. The loop
 # therefore keeps going while the top k1 is within TOL_REL (relative) of the start's k1. Exact
@@ -38,9 +56,9 @@ INF = np.inf
 # break D* Lite's invariants, they only cost time.
 TOL_REL = 1e-10
 
-# Neighbour order of `planning._astar_kernels.search`: straight moves first.
-D_ROW = (-1, 1, 0, 0, -1, -1, 1, 1)
-D_COL = (0, 0, -1, 1, -1, 1, -1, 1)
+# Neighbour order of `planning._astar_kernels.search` (straight moves first) is written out as
+# local tuples in each loop, as A* does: numba indexes a local tuple fast, while a module-level one
+# indexed through an inlined helper made path extraction ~6x slower.
 
 
 @njit(cache=True, inline="always")
@@ -55,16 +73,15 @@ def edge_cost(
     has_cost: bool,
     width: int,
     u: int,
-    k: int,
+    dr: int,
+    dc: int,
     corner_cutting: bool,
 ) -> float:
-    """Cost of the move from `u` in direction `k` (index into D_ROW/D_COL); inf if not allowed."""
-    dr = D_ROW[k]
-    dc = D_COL[k]
+    """Cost of the move from `u` by (dr, dc) (one of the 8 neighbour steps); inf if not allowed."""
     v = u + dr * width + dc
     if state[u] == BLOCKED or state[v] == BLOCKED:
         return INF
-    if k < 4:
+    if dr == 0 or dc == 0:
         step = 1.0
     else:
         if not corner_cutting and (state[u + dr * width] == BLOCKED or state[u + dc] == BLOCKED):
@@ -151,18 +168,29 @@ def _remove(hk1, hk2, hnode, pos, u, size):  # pragma: no cover - compiled
     return size
 
 
-@njit(cache=True)
-def _update_vertex(g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale):
+@njit(cache=True, inline="always")
+def calc_key(gu: float, ru: float, h: float, km: float, mode: int) -> tuple[float, float]:
+    """The queue key of a cell with values g, rhs and heuristic h (see the module docstring)."""
+    m = gu if gu < ru else ru
+    k1 = m + h + km
+    if mode == KEYS_PAPER:
+        return k1, m
+    if gu < ru:  # underconsistent: ahead of every over/consistent cell with the same k1
+        return k1 - UNDER_MARGIN * (k1 if k1 > 1.0 else 1.0), 0.0
+    return k1 - TIE_EPS * m, 0.0
+
+
+@njit(cache=True, inline="always")
+def _update_vertex(g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale, mode):
     """The paper's UpdateVertex: (re)key an inconsistent cell, drop a consistent one."""
     gu = g[u]
     ru = rhs[u]
     if gu != ru:
-        m = gu if gu < ru else ru
-        k1 = m + _h(start, u, width, h_scale) + km
+        k1, k2 = calc_key(gu, ru, _h(start, u, width, h_scale), km, mode)
         if pos[u] >= 0:
-            _place(hk1, hk2, hnode, pos, pos[u], k1, m, u, size)
+            _place(hk1, hk2, hnode, pos, pos[u], k1, k2, u, size)
         else:
-            _sift_up(hk1, hk2, hnode, pos, size, k1, m, u)
+            _sift_up(hk1, hk2, hnode, pos, size, k1, k2, u)
             size += 1
     elif pos[u] >= 0:
         size = _remove(hk1, hk2, hnode, pos, u, size)
@@ -172,13 +200,15 @@ def _update_vertex(g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_sc
 @njit(cache=True, inline="always")
 def _best_successor(state, cost, has_cost, width, g, u, corner_cutting):
     """min over moves u -> v of c(u, v) + g(v), and the first v (in neighbour order) reaching it."""
+    d_row = (-1, 1, 0, 0, -1, -1, 1, 1)
+    d_col = (0, 0, -1, 1, -1, 1, -1, 1)
     best = INF
     arg = -1
     for k in range(8):
-        c = edge_cost(state, cost, has_cost, width, u, k, corner_cutting)
+        c = edge_cost(state, cost, has_cost, width, u, d_row[k], d_col[k], corner_cutting)
         if c == INF:
             continue
-        v = u + D_ROW[k] * width + D_COL[k]
+        v = u + d_row[k] * width + d_col[k]
         val = c + g[v]
         if val < best:
             best = val
@@ -204,64 +234,85 @@ def compute_shortest_path(
     km: float,
     corner_cutting: bool,
     h_scale: float,
+    mode: int,
 ) -> tuple[int, int]:
     """The paper's ComputeShortestPath for the robot at `start`. Returns (heap size, expansions).
 
     An expansion is a cell taken off the queue and made consistent (g := rhs) or
     underconsistent-reset (g := inf); re-keying a stale entry is not counted.
     """
+    d_row = (-1, 1, 0, 0, -1, -1, 1, 1)
+    d_col = (0, 0, -1, 1, -1, 1, -1, 1)
     expansions = 0
     while size > 0:
         gs = g[start]
         rs = rhs[start]
-        s1 = (gs if gs < rs else rs) + km
-        limit = s1 + TOL_REL * (s1 if s1 > 1.0 else 1.0)
-        if not (hk1[0] <= limit or rs > gs):
-            break
+        if not rs > gs:  # the start is not underconsistent: compare the top with its key
+            if mode == KEYS_PAPER:
+                s1 = (gs if gs < rs else rs) + km
+                if not hk1[0] <= s1 + TOL_REL * (s1 if s1 > 1.0 else 1.0):
+                    break
+            else:
+                # Over/consistent start: key rs + km - TIE_EPS * rs (inf when unreachable).
+                s1 = rs + km - TIE_EPS * rs if rs < INF else INF
+                if not hk1[0] < s1:
+                    break
         u = hnode[0]
         old1 = hk1[0]
         old2 = hk2[0]
         gu = g[u]
         ru = rhs[u]
-        m = gu if gu < ru else ru
-        new1 = m + _h(start, u, width, h_scale) + km
-        if _key_less(old1, old2, new1, m):
+        new1, new2 = calc_key(gu, ru, _h(start, u, width, h_scale), km, mode)
+        if _key_less(old1, old2, new1, new2):
             # Stale key (the robot moved since it was computed): re-key, it sinks.
-            _sift_down(hk1, hk2, hnode, pos, 0, new1, m, u, size)
+            _sift_down(hk1, hk2, hnode, pos, 0, new1, new2, u, size)
         elif gu > ru:
             g[u] = ru
             size = _remove(hk1, hk2, hnode, pos, u, size)
             expansions += 1
+            # The hot loop: edge_cost written out (u is free here; the move s -> u passes the
+            # same two corner cells as u -> s, and its cost adds the same two cell costs).
             for k in range(8):
-                c = edge_cost(state, cost, has_cost, width, u, k, corner_cutting)
-                if c == INF:
+                dr = d_row[k]
+                dc = d_col[k]
+                s = u + dr * width + dc
+                if s == goal or state[s] == BLOCKED:
                     continue
-                s = u + D_ROW[k] * width + D_COL[k]
-                if s == goal:
-                    continue
+                if k < 4:
+                    c = 1.0
+                else:
+                    if not corner_cutting and (
+                        state[u + dr * width] == BLOCKED or state[u + dc] == BLOCKED
+                    ):
+                        continue
+                    c = SQRT2
+                if has_cost:
+                    c = c * (0.5 * (cost[s] + cost[u]))
                 cand = c + ru
                 if cand < rhs[s]:
                     rhs[s] = cand
                     size = _update_vertex(
-                        g, rhs, hk1, hk2, hnode, pos, size, s, start, km, width, h_scale
+                        g, rhs, hk1, hk2, hnode, pos, size, s, start, km, width, h_scale, mode
                     )
         else:
             g_old = gu
             g[u] = INF
             expansions += 1
             for k in range(8):
-                c = edge_cost(state, cost, has_cost, width, u, k, corner_cutting)
+                c = edge_cost(state, cost, has_cost, width, u, d_row[k], d_col[k], corner_cutting)
                 if c == INF:
                     continue
-                s = u + D_ROW[k] * width + D_COL[k]
+                s = u + d_row[k] * width + d_col[k]
                 # rhs(s) is kept exactly equal to min over its moves of c + g, computed with
                 # the same float operations, so this equality test is exact.
                 if s != goal and rhs[s] == c + g_old:
                     rhs[s] = _best_successor(state, cost, has_cost, width, g, s, corner_cutting)[0]
                     size = _update_vertex(
-                        g, rhs, hk1, hk2, hnode, pos, size, s, start, km, width, h_scale
+                        g, rhs, hk1, hk2, hnode, pos, size, s, start, km, width, h_scale, mode
                     )
-            size = _update_vertex(g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale)
+            size = _update_vertex(
+                g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale, mode
+            )
     return size, expansions
 
 
@@ -286,6 +337,7 @@ def update_cells(
     km: float,
     corner_cutting: bool,
     h_scale: float,
+    mode: int,
 ) -> tuple[int, int]:
     """Set `state[cells[i]]` to blocked/free per `blocked[i]` and repair rhs where moves changed.
 
@@ -323,8 +375,57 @@ def update_cells(
         else:
             new_rhs = _best_successor(state, cost, has_cost, width, g, u, corner_cutting)[0]
         rhs[u] = new_rhs
-        size = _update_vertex(g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale)
+        size = _update_vertex(
+            g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale, mode
+        )
     return size, flipped
+
+
+@njit(cache=True, inline="always")
+def _walk(state, cost, has_cost, width, g, start, goal, corner_cutting, out):
+    """Follow argmin c(u, v) + g(v) from `start`; write the cells to `out` if it is non-empty.
+
+    Returns the number of cells, or 0 when stuck or longer than the grid.
+    """
+    d_row = (-1, 1, 0, 0, -1, -1, 1, 1)
+    d_col = (0, 0, -1, 1, -1, 1, -1, 1)
+    n = state.size
+    write = out.size > 0
+    u = start
+    length = 1
+    if write:
+        out[0] = u
+    while u != goal:
+        best = INF
+        arg = -1
+        for k in range(8):
+            dr = d_row[k]
+            dc = d_col[k]
+            v = u + dr * width + dc
+            gv = g[v]
+            if gv == INF or state[v] == BLOCKED:
+                continue
+            if k < 4:
+                c = 1.0
+            else:
+                if not corner_cutting and (
+                    state[u + dr * width] == BLOCKED or state[u + dc] == BLOCKED
+                ):
+                    continue
+                c = SQRT2
+            if has_cost:
+                c = c * (0.5 * (cost[u] + cost[v]))
+            val = c + gv
+            if val < best:
+                best = val
+                arg = v
+        if arg < 0 or length >= n:
+            return 0
+        if write:
+            out[length] = arg
+        length += 1
+        u = arg
+    return length
 
 
 @njit(cache=True)
@@ -340,23 +441,16 @@ def extract_path(
 ) -> np.ndarray:
     """Follow argmin c(u, v) + g(v) from `start` to `goal` (flat padded cells, int64).
 
-    Ties go to the first move in neighbour order. Empty when no finite move exists or the walk
-    runs longer than the number of cells (neither happens after a finished search).
+    The same move rule and cost as `edge_cost` (written out here: this walk runs on every plan
+    and the generic helper made it several times slower). Ties go to the first move in neighbour
+    order. Empty when no finite move exists or the walk runs longer than the number of cells
+    (neither happens after a finished search). Two passes (count, then fill) so the output is
+    allocated once.
     """
-    n = state.size
-    path = np.empty(16, np.int64)
-    path[0] = start
-    length = 1
-    u = start
-    while u != goal:
-        best, v = _best_successor(state, cost, has_cost, width, g, u, corner_cutting)
-        if v < 0 or best == INF or length >= n:
-            return np.empty(0, np.int64)
-        if length == path.size:
-            grown = np.empty(2 * path.size, np.int64)
-            grown[:length] = path[:length]
-            path = grown
-        path[length] = v
-        length += 1
-        u = v
-    return path[:length].copy()
+    none = np.empty(0, np.int64)
+    length = _walk(state, cost, has_cost, width, g, start, goal, corner_cutting, none)
+    if length == 0:
+        return none
+    path = np.empty(length, np.int64)
+    _walk(state, cost, has_cost, width, g, start, goal, corner_cutting, path)
+    return path

@@ -27,8 +27,10 @@ tie-break (deeper node first) reaches first.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -39,6 +41,8 @@ from planning.astar import Cell, SearchResult, _check_cell, _check_grid, _prepar
 __all__ = ["DStarLite", "warmup"]
 
 _NO_COST = np.ones(1, np.float64)
+KeyOrder = Literal["deep", "paper"]
+_KEY_ORDERS: dict[str, int] = {"deep": _dk.KEYS_DEEP, "paper": _dk.KEYS_PAPER}
 
 
 class DStarLite:
@@ -47,6 +51,10 @@ class DStarLite:
     occupied: bool (rows, cols), True = obstacle; copied (the planner keeps its own belief,
         changed only through ``update_cells`` / ``update_belief``).
     goal: (row, col). corner_cutting, cell_cost: as in `planning.astar.astar`.
+    keys: queue order. ``"deep"`` (default): among cells with equal k1, underconsistent ones
+        first, then the one nearest the robot (A*'s tie-break); ``"paper"``: the paper's
+        [k1; min(g, rhs)], which expands every cell tied with the robot's k1 (on open ground a
+        whole band: many more expansions, the same costs). See `planning._dstar_kernels`.
     Raises ValueError for a bad grid, a goal outside the grid or on an obstacle, or a bad
     ``cell_cost``.
 
@@ -61,7 +69,11 @@ class DStarLite:
         *,
         corner_cutting: bool = True,
         cell_cost: np.ndarray | None = None,
+        keys: KeyOrder = "deep",
     ) -> None:
+        if keys not in _KEY_ORDERS:
+            raise ValueError(f"keys must be one of {sorted(_KEY_ORDERS)}, got {keys!r}")
+        self._mode = _KEY_ORDERS[keys]
         occ = _check_grid(occupied)
         self._goal = _check_cell(goal, "goal", occ)
         cost_flat, self._h_scale = _prepare_cost(cell_cost, occ.shape)
@@ -74,6 +86,7 @@ class DStarLite:
         state = np.full((rows + 2, self._width), BLOCKED, dtype=np.uint8)
         np.multiply(occ, BLOCKED, out=state[1:-1, 1:-1], dtype=np.uint8, casting="unsafe")
         self._state2d = state
+        self._belief = occ.copy()  # = state[1:-1, 1:-1] == BLOCKED, kept for fast diffs
         self._state = state.reshape(-1)
         n = self._state.size
         self._g = np.full(n, np.inf)
@@ -102,6 +115,7 @@ class DStarLite:
                 0.0,
                 self._width,
                 self._h_scale,
+                self._mode,
             )
         )
         self._km = 0.0
@@ -124,7 +138,7 @@ class DStarLite:
     @property
     def occupied(self) -> np.ndarray:
         """The planner's belief, (rows, cols) bool (a copy)."""
-        return self._state2d[1:-1, 1:-1] == BLOCKED
+        return self._belief.copy()
 
     # -- robot and belief ---------------------------------------------------------------------
 
@@ -166,11 +180,21 @@ class DStarLite:
         occ = _check_grid(occupied)
         if occ.shape != self._shape:
             raise ValueError(f"belief shape {occ.shape} != planner shape {self._shape}")
-        changed = np.argwhere(occ != (self._state2d[1:-1, 1:-1] == BLOCKED))
+        changed = np.flatnonzero(occ != self._belief)
         if len(changed) == 0:
             return 0
-        flat = (changed[:, 0] + 1) * self._width + changed[:, 1] + 1
-        return self._apply(flat.astype(np.int64), occ[changed[:, 0], changed[:, 1]].copy())
+        r, c = np.divmod(changed, self._shape[1])
+        return self._apply(((r + 1) * self._width + c + 1).astype(np.int64), occ.ravel()[changed])
+
+    def copy(self) -> DStarLite:
+        """An independent planner in the same state (to branch a search, or to time a replan
+        repeatedly from one state)."""
+        other = copy.copy(self)
+        for name, value in vars(self).items():
+            if isinstance(value, np.ndarray) and name not in ("_cost", "_state"):
+                setattr(other, name, value.copy())
+        other._state = other._state2d.reshape(-1)  # a view of the copied 2-D state
+        return other
 
     # -- planning -----------------------------------------------------------------------------
 
@@ -210,6 +234,7 @@ class DStarLite:
             self._km,
             self._corner_cutting,
             self._h_scale,
+            self._mode,
         )
         self._size = int(self._size)
         self.last_expansions = int(expansions)
@@ -276,8 +301,11 @@ class DStarLite:
             self._km,
             self._corner_cutting,
             self._h_scale,
+            self._mode,
         )
         self._size = int(self._size)
+        r, c = np.divmod(flat, self._width)
+        self._belief[r - 1, c - 1] = self._state2d[r, c] == BLOCKED
         return int(flipped)
 
 

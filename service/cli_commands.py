@@ -132,6 +132,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_serve(args: argparse.Namespace) -> int:
+    import logging
+
     import uvicorn
 
     from service.app import create_app
@@ -151,6 +153,10 @@ def run_serve(args: argparse.Namespace) -> int:
         queue=args.queue,
         max_upload_mb=args.max_upload_mb,
         torch_threads=args.torch_threads,
+    )
+    # The service's own messages (model loading) in uvicorn's style, at uvicorn's level.
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(levelname)s:     %(name)s: %(message)s"
     )
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
     return 0

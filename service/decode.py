@@ -76,12 +76,50 @@ def sniff_image(data: bytes) -> str | None:
     return None
 
 
+MAX_IMAGE_PIXELS = 40_000_000
+"""Images above this many pixels are refused before decoding (a small file can hold a huge
+image; KITTI frames have 0.47 Mpx)."""
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def image_dimensions(data: bytes, kind: str) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's SOF header, without decoding; None if
+    the header cannot be read (the decoder then reports the file as corrupt)."""
+    if kind == "png":
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            return None
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    i = 2
+    while i + 9 < len(data):  # JPEG: walk the marker segments up to the frame header
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker in _JPEG_SOF:
+            h = int.from_bytes(data[i + 5 : i + 7], "big")
+            w = int.from_bytes(data[i + 7 : i + 9], "big")
+            return w, h
+        i += 2 + length
+    return None
+
+
 def _imdecode(data: bytes, field: str, flags: int) -> np.ndarray:
     kind = sniff_image(data)
     if kind is not None and kind not in _SUPPORTED_IMAGES:
         raise ServiceError(415, field, f"{kind.upper()} is not supported: send a PNG or JPEG")
     if kind is None:
         raise ServiceError(422, field, "not a PNG or JPEG image (unrecognised leading bytes)")
+    dims = image_dimensions(data, kind)
+    if dims is not None and dims[0] * dims[1] > MAX_IMAGE_PIXELS:
+        raise ServiceError(
+            422,
+            field,
+            f"image is {dims[0]}x{dims[1]} px, over the {MAX_IMAGE_PIXELS / 1e6:.0f} Mpx limit",
+        )
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None or img.size == 0:
         raise ServiceError(422, field, f"could not decode the {kind.upper()} image (corrupt?)")

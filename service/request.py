@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import lru_cache
 
 import numpy as np
 
@@ -23,6 +24,7 @@ from perception.grid import GridSpec
 from perception.io import KITTI_IMAGE_SIZES, Calib
 from perception.io.sequence import DEFAULT_IMAGE_SIZE
 from perception.labels import raw_to_train
+from perception.synth.stereo import kitti_calib
 from service.decode import (
     LabelsFormat,
     decode_bev_image,
@@ -94,10 +96,9 @@ class PlanJob:
     labels_format: LabelsFormat = LabelsFormat.KITTI_RAW
 
 
+@lru_cache(maxsize=1)
 def default_calib() -> Calib:
     """The calibration used when a request has none: the synthetic KITTI-like rig."""
-    from perception.synth.stereo import kitti_calib
-
     return kitti_calib()
 
 

@@ -40,20 +40,28 @@ def raw_geometry(rate: int, patch: int) -> tuple[int, int]:
     return 2 * rate, rate // 2
 
 
-def source_valid(hole: torch.Tensor, rate: int, patch: int) -> torch.Tensor:
-    """Which source patches may be copied from: those reading no hole cell at all.
+def source_valid(
+    hole: torch.Tensor, rate: int, patch: int, max_hole: float = 0.0
+) -> torch.Tensor:
+    """Which source patches may be copied from.
 
     Args:
         hole: (B, 1, H, W) bool or float (nonzero = hole) at the feature resolution.
+        max_hole: largest share of hole cells allowed under a source's raw patch and under its
+            key patch; 0 (the default, the paper's rule) means no hole cell at all.
 
     Returns: (B, L) bool, L = (H / rate) * (W / rate), row-major over the small grid.
     """
     h = (hole != 0).to(torch.float32)
     kr, pad = raw_geometry(rate, patch)
-    raw_touch = F.unfold(h, kr, stride=rate, padding=pad).amax(dim=1)
     small = h[:, :, ::rate, ::rate] if rate > 1 else h
-    key_touch = F.unfold(small, patch, padding=patch // 2).amax(dim=1)
-    return (raw_touch == 0) & (key_touch == 0)
+    if max_hole <= 0:
+        raw_touch = F.unfold(h, kr, stride=rate, padding=pad).amax(dim=1)
+        key_touch = F.unfold(small, patch, padding=patch // 2).amax(dim=1)
+        return (raw_touch == 0) & (key_touch == 0)
+    raw_share = F.unfold(h, kr, stride=rate, padding=pad).mean(dim=1)
+    key_share = F.unfold(small, patch, padding=patch // 2).mean(dim=1)
+    return (raw_share <= max_hole) & (key_share <= max_hole)
 
 
 def _identity_conv(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -92,6 +100,8 @@ class ContextualAttention(nn.Module):
         rate: downsampling of the matching (1, 2 or 4). patch: matching patch size (odd).
         softmax_scale: the softmax temperature's inverse (10 in the paper).
         fuse: apply the score propagation; fuse_k: its kernel size.
+        max_hole: share of hole cells a source patch may read (0: none, strict; see
+            ``source_valid``). Above 0, hole features of the admitted sources do reach the output.
 
     Shape: f, b (B, C, H, W), hole (B, 1, H, W) -> (B, C, H, W); H, W divisible by ``rate``.
     """
@@ -103,11 +113,12 @@ class ContextualAttention(nn.Module):
         softmax_scale: float = 10.0,
         fuse: bool = True,
         fuse_k: int = 3,
+        max_hole: float = 0.0,
     ) -> None:
         super().__init__()
         if rate not in (1, 2, 4):
             raise ValueError(f"rate must be 1, 2 or 4, got {rate}")
-        self.rate, self.patch = rate, patch
+        self.rate, self.patch, self.max_hole = rate, patch, max_hole
         self.softmax_scale, self.fuse, self.fuse_k = softmax_scale, fuse, fuse_k
 
     def forward(
@@ -150,7 +161,7 @@ class ContextualAttention(nn.Module):
         # One grouped convolution scores every sample against its own patches.
         scores = F.conv2d(f_s.reshape(1, bsz * c, hs, ws), keys, padding=k // 2, groups=bsz)
         scores = scores.view(bsz, n, hs, ws)
-        valid = source_valid(hole, r, k)  # (B, L)
+        valid = source_valid(hole, r, k, self.max_hole)  # (B, L)
         if self.fuse:
             # Zero the hole sources first: fusion adds neighbouring sources' scores, which would
             # otherwise carry hole features into the weights of valid sources.

@@ -65,12 +65,16 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         help="stop (with a checkpoint) after this many optimiser steps in all",
     )
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
-    p.add_argument("--threads", type=_positive_int, default=None, help="torch threads (default: torch's)")
+    p.add_argument(
+        "--threads", type=_positive_int, default=None, help="torch threads (default: torch's)"
+    )
     p.add_argument(
         "--val-sequences", nargs="+", default=["10"],
         help="validation sequences, held out from training (default 10)",
     )
-    p.add_argument("--val-max", type=int, default=200, help="validation pairs at most (default 200)")
+    p.add_argument(
+        "--val-max", type=int, default=200, help="validation pairs at most (default 200)"
+    )
     p.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (default 2e-4)")
     p.add_argument("--width", type=_positive_int, default=32, help="base width (default 32)")
     p.add_argument(
@@ -78,6 +82,14 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         help="base width of the refinement network (default: --width)",
     )
     p.add_argument("--no-attention", action="store_true", help="drop the contextual attention")
+    p.add_argument(
+        "--attn-hole-threshold", type=float, default=0.9,
+        help="feature cells (4x4 cells) more unobserved than this are attention hole (0.9)",
+    )
+    p.add_argument(
+        "--attn-source-max-hole", type=float, default=0.0,
+        help="share of hole a source patch may contain (default 0: none, the paper's rule)",
+    )
     p.add_argument(
         "--target", choices=("auto", "world", "voxel"), default="auto",
         help="training truth: target_world when present (auto), always it (world), or target",
@@ -89,6 +101,10 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--adversarial", action="store_true", help="add the WGAN-GP global+local loss")
     p.add_argument("--adv-weight", type=float, default=0.01, help="adversarial loss weight")
+    p.add_argument(
+        "--bf16", action="store_true",
+        help="bfloat16 autocast + channels_last: about 2x faster on CPUs with AMX/AVX512-BF16",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_train)
 
@@ -98,8 +114,10 @@ def _run_train(args: argparse.Namespace) -> int:
     from perception.inpainting.train import RunOptions, TrainConfig, train
 
     model = InpaintConfig(
-        width=args.width, refine_width=args.refine_width, attention=not args.no_attention
-    )
+        width=args.width, refine_width=args.refine_width, attention=not args.no_attention,
+        attn_hole_threshold=args.attn_hole_threshold,
+        attn_source_max_hole=args.attn_source_max_hole,
+    )  # fmt: skip
     cfg = TrainConfig(
         epochs=args.epochs, batch=args.batch, size=args.size, lr=args.lr, seed=args.seed,
         val_sequences=_sequences(args.val_sequences), val_max=args.val_max, target=args.target,
@@ -111,6 +129,7 @@ def _run_train(args: argparse.Namespace) -> int:
     run = RunOptions(
         device=args.device, workers=args.workers, checkpoint_minutes=args.checkpoint_minutes,
         max_steps=args.max_steps, threads=args.threads, progress=not args.no_progress,
+        bf16=args.bf16,
     )  # fmt: skip
     result = train(args.data, args.out, cfg, run, resume=args.resume)
     last = result["rows"][-1] if result["rows"] else {}
@@ -144,6 +163,10 @@ def _register_eval(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--baselines-only", action="store_true", help="skip the network")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
+    p.add_argument(
+        "--precision", choices=("fp32", "bf16"), default="fp32",
+        help="network arithmetic: fp32 (default) or bfloat16 autocast (faster on AMX CPUs)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_eval)
 
@@ -169,9 +192,9 @@ def _run_eval(args: argparse.Namespace) -> int:
         from perception.inpainting.infer import Inpainter
 
         inp = (
-            Inpainter.load(args.weights, args.device, args.threads)
+            Inpainter.load(args.weights, args.device, args.threads, args.precision)
             if args.weights
-            else Inpainter.default(args.device, args.threads)
+            else Inpainter.default(args.device, args.threads, args.precision)
         )
         info = {"name": inp.name, "version": inp.version, "weights": str(args.weights or "default")}
 
@@ -199,7 +222,9 @@ def _register_inpaint(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--input", required=True, help="input PNG")
     p.add_argument("--out", required=True, help="output PNG of the completed map")
-    p.add_argument("--weights", default=None, help="inpainting weights (default weights/inpaint.pt)")
+    p.add_argument(
+        "--weights", default=None, help="inpainting weights (default weights/inpaint.pt)"
+    )
     p.add_argument(
         "--prob", default=None,
         help="also write the obstacle probability as a PNG (inferno colours, grey outside hull)",
@@ -210,6 +235,10 @@ def _register_inpaint(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
+    p.add_argument(
+        "--precision", choices=("fp32", "bf16"), default="fp32",
+        help="network arithmetic: fp32 (default) or bfloat16 autocast (faster on AMX CPUs)",
+    )
     p.set_defaults(func=_run_inpaint)
 
 
@@ -232,9 +261,9 @@ def _run_inpaint(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"{args.input}: input PNG not found")
     classes, mask = read_bev_png(args.input)
     inp = (
-        Inpainter.load(args.weights, args.device, args.threads)
+        Inpainter.load(args.weights, args.device, args.threads, args.precision)
         if args.weights
-        else Inpainter.default(args.device, args.threads)
+        else Inpainter.default(args.device, args.threads, args.precision)
     )
     res = inp(classes, mask, pool_factor=args.pool)
     write_png(args.out, render_bev(res.classes))

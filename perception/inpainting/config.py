@@ -10,7 +10,7 @@ from perception.labels import NUM_TRAIN
 __all__ = ["InpaintConfig", "NUM_CLASSES", "IN_CHANNELS"]
 
 NUM_CLASSES = NUM_TRAIN - 1
-"""Predicted classes: train ids 1..19 (logit k is train id k + 1); 0 (unknown) is never predicted."""
+"""Predicted classes: train ids 1..19 (logit k is train id k + 1); 0 is never predicted."""
 
 IN_CHANNELS = NUM_TRAIN + 2
 """Input channels: one-hot of the 20 train ids (channel 0 = unknown), inpaint mask, outside hull."""
@@ -26,8 +26,11 @@ class InpaintConfig:
     (the feature maps are 1/4 of the input), with softmax scale ``attn_softmax_scale`` and the
     paper's score fusion (``attn_fuse``, kernel ``attn_fuse_k``). A feature cell (4 x 4 input
     cells) counts as hole for the attention when more than ``attn_hole_threshold`` of its input
-    cells are unobserved (in the mask or outside the hull): sparse lidar maps have almost no
-    fully observed 4 x 4 block, so the paper's "any hole pixel" rule would leave no sources.
+    cells are unobserved (in the mask or outside the hull; default 0.9: at most one of the 16
+    cells observed): sparse lidar maps have almost no fully observed 4 x 4 block, so the
+    paper's "any hole pixel" rule at the input resolution would leave no sources. A source
+    patch may read at most ``attn_source_max_hole`` hole feature cells (share; default 0 = none,
+    the paper's rule, so hole features never reach the fill).
     """
 
     width: int = 32
@@ -39,7 +42,8 @@ class InpaintConfig:
     attn_softmax_scale: float = 10.0
     attn_fuse: bool = True
     attn_fuse_k: int = 3
-    attn_hole_threshold: float = 0.5
+    attn_hole_threshold: float = 0.9
+    attn_source_max_hole: float = 0.0
 
     def __post_init__(self) -> None:
         if self.width < 2 or self.width % 2:
@@ -57,7 +61,13 @@ class InpaintConfig:
             raise ValueError(f"InpaintConfig.attn_fuse_k must be odd, got {self.attn_fuse_k}")
         if not 0.0 <= self.attn_hole_threshold < 1.0:
             raise ValueError(
-                f"InpaintConfig.attn_hole_threshold must be in [0, 1), got {self.attn_hole_threshold}"
+                "InpaintConfig.attn_hole_threshold must be in [0, 1), "
+                f"got {self.attn_hole_threshold}"
+            )
+        if not 0.0 <= self.attn_source_max_hole < 1.0:
+            raise ValueError(
+                "InpaintConfig.attn_source_max_hole must be in [0, 1), "
+                f"got {self.attn_source_max_hole}"
             )
         if any(int(d) < 1 for d in self.dilations):
             raise ValueError(f"InpaintConfig.dilations must be >= 1, got {self.dilations}")

@@ -30,7 +30,14 @@ from perception.inpainting.metrics import class_iou, confusion, mean_iou, obstac
 from perception.labels import NUM_TRAIN, TRAIN_NAMES
 from perception.render import render_bev, write_png
 
-__all__ = ["evaluate_pairs", "results_markdown", "example_grid", "write_results", "default_fills", "Fill"]
+__all__ = [
+    "evaluate_pairs",
+    "results_markdown",
+    "example_grid",
+    "write_results",
+    "default_fills",
+    "Fill",
+]
 
 Fill = Callable[[np.ndarray, np.ndarray], np.ndarray]
 EXAMPLE_COLUMNS = ("input", "ours", "nearest", "ground truth")
@@ -84,6 +91,9 @@ def evaluate_pairs(
             rows.append(row)
     results: dict[str, Any] = {
         "pairs": len(files),
+        "example_columns": ["input"]
+        + [n for n in ("ours", "nearest") if n in names]
+        + ["ground truth"],
         "target": target,
         "mask_cells_with_truth": mask_cells,
         "methods": {},
@@ -133,7 +143,9 @@ def results_markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def example_grid(rows: list[list[np.ndarray]], columns: Sequence[str] = EXAMPLE_COLUMNS) -> np.ndarray:
+def example_grid(
+    rows: list[list[np.ndarray]], columns: Sequence[str] = EXAMPLE_COLUMNS
+) -> np.ndarray:
     """Tile example rows (RGB images of one size) with 2-px black gaps and a title strip."""
     if not rows:
         raise ValueError("no example rows")
@@ -160,7 +172,8 @@ def write_results(out: str | Path, results: dict[str, Any], rows: list[list[np.n
     atomic_write_json(out / "results.json", results)
     atomic_write_text(out / "results.md", results_markdown(results))
     if rows:
-        write_png(out / "examples.png", example_grid(rows))
+        columns = results.get("example_columns", EXAMPLE_COLUMNS)
+        write_png(out / "examples.png", example_grid(rows, columns))
 
 
 def default_fills(ours: Fill | None) -> dict[str, Fill]:

@@ -157,6 +157,7 @@ class RefineNet(nn.Module):
             softmax_scale=config.attn_softmax_scale,
             fuse=config.attn_fuse,
             fuse_k=config.attn_fuse_k,
+            max_hole=config.attn_source_max_hole,
         )
         self.attn_out = nn.Sequential(ConvELU(4 * c, 4 * c, 3), ConvELU(4 * c, 4 * c, 3))
         self.decoder = nn.Sequential(

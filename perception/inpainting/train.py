@@ -128,6 +128,8 @@ class RunOptions:
     max_steps: int | None = None
     threads: int | None = None
     progress: bool = True
+    bf16: bool = False
+    """bfloat16 autocast + channels_last (about 2x faster on CPUs with AMX / AVX512-BF16)."""
 
 
 def _resolution(files: list[Path]) -> float:
@@ -227,13 +229,18 @@ def train(
 
     train_files, val_files = split_pairs(data, cfg.val_sequences)
     if not train_files:
-        raise ValueError(f"{data}: no training pairs (DIR/XX/NNNNNN.npz outside {cfg.val_sequences})")
+        raise ValueError(
+            f"{data}: no training pairs (DIR/XX/NNNNNN.npz outside sequences "
+            f"{' '.join(cfg.val_sequences)})"
+        )
     factor = _pool_factor(train_files, cfg.size, cfg.model.multiple)
     resolution = _resolution(train_files)
     val_files = _val_subset(val_files, cfg.val_max)
 
     torch.manual_seed(cfg.seed)
     model = InpaintNet(cfg.model).to(device)
+    if run.bf16:
+        model = model.to(memory_format=torch.channels_last)
     adv = cfg.adversarial
     betas = (0.5, 0.9) if adv else (0.9, 0.999)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=betas)
@@ -340,7 +347,9 @@ def train(
             c = b["classes"].to(device, non_blocking=True)
             m = b["mask"].to(device, non_blocking=True)
             t = b["target"].to(device, non_blocking=True)
-            outp = model(c, m)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=run.bf16):
+                outp = model(c, m)
+            outp = type(outp)(outp.coarse.float(), outp.refined.float())
             terms = inpaint_losses(
                 outp, c, m, t, weights_dev, cfg.known_weight, cfg.obstacle_weight
             )

@@ -17,7 +17,15 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from perception.synth.ground import OTHER_GROUND, PARKING, SIDEWALK, TERRAIN, GroundLayers, offset_polyline, trim_polyline
+from perception.synth.ground import (
+    OTHER_GROUND,
+    PARKING,
+    SIDEWALK,
+    TERRAIN,
+    GroundLayers,
+    offset_polyline,
+    trim_polyline,
+)
 from perception.synth.objects import Scene, rect
 from perception.synth.streets import RoadNetwork, resample
 
@@ -140,7 +148,8 @@ class _BlockFiller:
         self.block_depth = bd * self.frame.res  # metres from the block's street edge
 
     # -- helpers ------------------------------------------------------------------------------
-    def _ok_ground(self, pts: np.ndarray, plabel: np.ndarray | None = None, pid: int = 0) -> np.ndarray:
+    def _ok_ground(self, pts: np.ndarray) -> np.ndarray:
+        """Which points are free block ground (no object, gate or path) for a fence."""
         fr = self.frame
         r, c = fr.cell(pts[:, 0], pts[:, 1])
         ok = (self.scene.occupied[r, c] == 0) & (self.keepout[r, c] == 0) & self.layers.block[r, c]
@@ -188,7 +197,7 @@ class _BlockFiller:
         rng = self.rng
         self.layers.ground[sel] = TERRAIN
         self._scatter(sel, density, lambda xy: self._tree_at(xy, rng.uniform(0.8, 1.3)))
-        self._scatter(sel, density * 0.8, lambda xy: self._bush(xy, 1.2))
+        self._scatter(sel, self.cfg.undergrowth_density, lambda xy: self._bush(xy, 1.6))
 
     def park(self, sel: tuple[np.ndarray, np.ndarray]) -> None:
         self.layers.ground[sel] = TERRAIN
@@ -222,7 +231,7 @@ class _BlockFiller:
                         self.scene.vehicle(p, yaw + (np.pi if rng.random() < 0.5 else 0), self.h,
                                            "truck" if rng.random() < self.cfg.truck_share else "car")  # fmt: skip
 
-    def passages(self, blocks_lab: np.ndarray, n_blocks: int) -> None:
+    def passages(self) -> None:
         """Paved passages into some blocks (alleys): some run through, some end inside."""
         rng, fr = self.rng, self.frame
         p_pass = self.cfg.passage_prob
@@ -272,7 +281,7 @@ class _BlockFiller:
         cfg, rng, fr, layers = self.cfg, self.rng, self.frame, self.layers
         self.passage_mask = np.zeros(fr.shape, bool)
         blocks_lab_n, blocks_lab = cv2.connectedComponents(layers.block.astype(np.uint8), connectivity=4)
-        self.passages(blocks_lab, blocks_lab_n)
+        self.passages()
         parcels = _frontage_seeds(self.net, layers, fr, cfg, rng)
         plabel = _parcel_labels(parcels, layers, fr)
         deep = layers.block & (self.block_depth > cfg.parcel_depth_m)
@@ -361,7 +370,7 @@ class _BlockFiller:
         yaw = float(np.arctan2(par.t[1], par.t[0]))
         xy_all = fr.to_world(np.column_stack([sel[1], sel[0]]).astype(np.float64))
         rel = xy_all - par.front
-        u, v = rel @ par.t, rel @ par.n
+        v = rel @ par.n
         depth = float(np.percentile(v, 95)) if len(v) else 0.0
         setback = _u(rng, cfg.setback_m)
         bdepth = min(_u(rng, cfg.building_depth_m), depth - setback - 2.0)
@@ -431,6 +440,10 @@ class _BlockFiller:
         yard = sub & (self.scene.occupied[sl] == 0) & (self.keepout[sl] == 0)
         yr, yc = np.nonzero(yard)
         ys = (yr + sl[0].start, yc + sl[1].start)
+        # Shrubbery in the front garden and along the lot's street edge.
+        front = self.block_depth[ys] < max(setback, 3.0)
+        self._scatter((ys[0][front], ys[1][front]), cfg.front_shrub_density,
+                      lambda xy: self._bush(xy, 1.2))  # fmt: skip
         self._scatter(ys, cfg.yard_tree_density, lambda xy: self._tree_at(xy))
         self._scatter(ys, cfg.bush_density, lambda xy: self._bush(xy))
 
@@ -498,7 +511,7 @@ class _BlockFiller:
                 if key in fence_done:
                     continue
                 fence_done.add(key)
-                if rng.random() < 0.2:  # a hedge instead of a fence
+                if rng.random() < cfg.side_hedge_share:  # a hedge instead of a fence
                     for ra, rb in _run_segments(a, b, self._ok_ground):
                         scene.wall(ra, rb, hedge_h, hedge_t, 70,
                                    np.array([0.2, 0.42, 0.15]) * rng.uniform(0.8, 1.2), h)  # fmt: skip
@@ -543,7 +556,7 @@ def street_furniture(net: RoadNetwork, layers: GroundLayers, scene: Scene, cfg,
             # Parked cars in the parking strip.
             if park:
                 line = trim_polyline(offset_polyline(base, sign * (e.road_hw + park / 2)), ca + 2, cb + 2)
-                _along(line, lambda p, d: _park(scene, p, d, sign, cfg, rng), rng,
+                _along(line, lambda p, d, sign=sign: _park(scene, p, d, sign, cfg, rng), rng,
                        lambda: rng.uniform(5.0, 7.0))  # fmt: skip
             # Street trees on the verge, or in pits on wide sidewalks.
             vw, sw = e.verge[side], e.sidewalk[side]

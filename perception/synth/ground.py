@@ -137,7 +137,8 @@ def _stripe_quads(pts: np.ndarray, width: float, dash: float, gap: float) -> lis
     return out
 
 
-def marking_mesh(net: RoadNetwork, rng: np.random.Generator, z: float = 0.006) -> SemanticMesh:
+def marking_mesh(net: RoadNetwork, rng: np.random.Generator, size_m: float,
+                 z: float = 0.006) -> SemanticMesh:  # fmt: skip
     """Lane markings (raw 60) as flat quads just above the road: dashed centre lines on
     two-lane streets, a double solid line and dashed lane lines on four-lane streets, stop
     lines and zebra crossings at junctions of streets with sidewalks."""
@@ -177,13 +178,14 @@ def marking_mesh(net: RoadNetwork, rng: np.random.Generator, z: float = 0.006) -
                 quads.append(np.array([c0 - nrm * 0.25, c0 + nrm * 0.25,
                                        c0 + nrm * 0.25 + d * 3.0, c0 - nrm * 0.25 + d * 3.0]))  # fmt: skip
             sl = pt + d * 3.8
-            right = -nrm if at_start else nrm  # the incoming lane is to the driver's right
-            del right
             quads.append(np.array([sl - nrm * hw, sl + nrm * hw, sl + nrm * hw + d * 0.4,
                                    sl - nrm * hw + d * 0.4]))  # fmt: skip
     if not quads:
         return SemanticMesh.empty()
     q = np.stack(quads)
+    q = q[np.all((q >= 0) & (q <= size_m), axis=(1, 2))]
+    if not len(q):
+        return SemanticMesh.empty()
     # Orient every quad counter-clockwise (seen from above) so its face points up.
     area = 0.5 * np.sum(q[:, :, 0] * np.roll(q[:, :, 1], -1, 1) - q[:, :, 1] * np.roll(q[:, :, 0], -1, 1), 1)
     q[area < 0] = q[area < 0][:, ::-1]

@@ -18,6 +18,9 @@ Physics, kept deliberately simple (documented in docs/DATA.md):
   1/r^2 fall-off; rho = 0.1 gives ~54 m, rho >= ref gives ``max_range``);
 * dropout probability ``dropout + grazing_dropout * (1 - |cos(incidence)|) ** grazing_power``;
 * remission ``rho * (0.3 + 0.7 |cos(incidence)|)`` with 5 % multiplicative noise, in [0, 1];
+* surface roughness: a hit on a rough class (grass, bushes; ``ROUGHNESS_M``) lies a random
+  height h ~ N(0, sigma) off the flat mesh, i.e. h / |cos(incidence)| further along the ray
+  (clipped to ``max_roughness_shift_m``), so grazing rings on grass smear as in real scans;
 * range noise N(0, range_noise_m); returns nearer than ``min_range_m`` are dropped.
 """
 
@@ -40,6 +43,7 @@ __all__ = [
     "simulate_scan",
     "NIR_REFLECTIVITY",
     "transform_points",
+    "ROUGHNESS_M",
 ]
 
 
@@ -74,6 +78,8 @@ class LidarConfig:
     dropout: float = 0.02
     grazing_dropout: float = 0.25
     grazing_power: float = 8.0
+    roughness: bool = True  # per-class surface roughness (ROUGHNESS_M)
+    max_roughness_shift_m: float = 1.5
 
     def __post_init__(self) -> None:
         if self.n_beams < 1 or self.azimuth_steps < 1:
@@ -115,6 +121,12 @@ NIR_REFLECTIVITY: dict[int, float] = {
     50: 0.35, 51: 0.25, 52: 0.30, 70: 0.50, 71: 0.22, 72: 0.32, 80: 0.30, 81: 0.90, 99: 0.30,
 }  # fmt: skip
 _DEFAULT_NIR = 0.3
+# Surface roughness (m, 1 sigma of the height of what a beam hits about the modelled plane):
+# the mesh is flat where real grass, bushes and gravel are not.
+ROUGHNESS_M: dict[int, float] = {40: 0.005, 44: 0.01, 48: 0.01, 49: 0.02, 60: 0.005, 70: 0.08, 72: 0.04}
+_ROUGH_LUT = np.zeros(1 << 16, dtype=np.float32)
+for _raw, _sig in ROUGHNESS_M.items():
+    _ROUGH_LUT[_raw] = _sig
 _NIR_LUT = np.full(1 << 16, _DEFAULT_NIR, dtype=np.float32)
 for _raw, _rho in NIR_REFLECTIVITY.items():
     _NIR_LUT[_raw] = _rho
@@ -144,6 +156,7 @@ class MeshScene:
         self.tri_albedo = np.asarray(mesh.tri_albedo, dtype=np.float32)
         self.nthreads = int(nthreads)
         bright = self.tri_albedo.mean(axis=1)
+        self.tri_roughness = _ROUGH_LUT[self.tri_class]
         self.tri_reflectivity = np.clip(_NIR_LUT[self.tri_class] * (0.5 + bright), 0.02, 1.0)
 
     def cast(
@@ -244,9 +257,17 @@ def simulate_scan(
     u_drop = rng.random(n_rays)[idx]
     noise = rng.normal(0.0, 1.0, n_rays)[idx]
     rem_noise = rng.normal(0.0, 1.0, n_rays)[idx]
+    bump = rng.normal(0.0, 1.0, n_rays)[idx]
     max_r = np.minimum(cfg.max_range_m, cfg.max_range_m * np.sqrt(rho / cfg.ref_reflectivity))
     p_drop = cfg.dropout + cfg.grazing_dropout * (1.0 - cos_inc) ** cfg.grazing_power
-    r = rng_t + cfg.range_noise_m * noise
+    # Surface roughness: a height offset h ~ N(0, sigma_class) of the hit along the normal
+    # moves the return by h / cos(incidence) along the ray (rings on grass smear radially).
+    if cfg.roughness:
+        h = scene.tri_roughness[tri] * bump
+        rough_dr = np.clip(h / np.maximum(cos_inc, 0.05), -cfg.max_roughness_shift_m, cfg.max_roughness_shift_m)
+    else:
+        rough_dr = 0.0
+    r = rng_t + rough_dr + cfg.range_noise_m * noise
     keep = (rng_t <= max_r) & (u_drop >= p_drop) & (r >= cfg.min_range_m)
     idx, tri, r = idx[keep], tri[keep], r[keep]
     xyz = d_sensor[idx].astype(np.float64) * r[:, None]

@@ -29,6 +29,15 @@ class Footprint:
     z0: float
     z1: float
     size: float = 0.0
+    centre: tuple[float, float, float] | None = None  # 'crown': ellipsoid centre ...
+    rz: float = 0.0  # ... and vertical semi-axis
+
+    def clipped(self, ceiling: float) -> np.ndarray:
+        """A 'crown' outline (K, 2) of the part of the ellipsoid below ``ceiling``."""
+        cx, cy, cz = self.centre
+        dz = max(cz - ceiling, 0.0)
+        f = float(np.sqrt(max(1.0 - (dz / self.rz) ** 2, 0.0)))
+        return np.array([cx, cy]) + (self.xy - (cx, cy)) * f
 
 
 def rect(center: np.ndarray, length: float, width: float, yaw: float) -> np.ndarray:
@@ -156,7 +165,9 @@ class Scene:
              conifer: bool = False) -> None:  # fmt: skip
         rng = self.rng
         trunk_r = float(np.clip(0.06 * crown_r + rng.uniform(0.05, 0.12), 0.08, 0.45))
-        crown_base = height * rng.uniform(0.3, 0.45) if not conifer else height * 0.15
+        # Many crowns hang low enough to show below the BEV ceiling; some only their trunk.
+        crown_base = rng.uniform(1.2, 4.0) if not conifer else rng.uniform(0.3, 1.5)
+        crown_base = min(crown_base, 0.5 * height)
         crown_h = height - crown_base
         inst = self._instance()
         trunk_top = crown_base + 0.35 * crown_h
@@ -172,8 +183,10 @@ class Scene:
         self.meshes.append(crown)
         self.footprints.append(Footprint("disc", np.asarray(xy, np.float64)[None], 71, base_z,
                                          base_z + trunk_top, max(trunk_r, 0.15)))  # fmt: skip
-        self.footprints.append(Footprint("poly", _hull(crown.vertices), 70,
-                                         float(crown.vertices[:, 2].min()), base_z + height))  # fmt: skip
+        cz = base_z + crown_base + rz
+        self.footprints.append(Footprint("crown", _hull(crown.vertices), 70,
+                                         float(crown.vertices[:, 2].min()), base_z + height,
+                                         centre=(float(xy[0]), float(xy[1]), cz), rz=rz))  # fmt: skip
         self.mark_disc(xy, trunk_r + 0.1)
         self._count("tree")
 
@@ -184,7 +197,9 @@ class Scene:
                       (radius, radius * rng.uniform(0.8, 1.2), height * 0.55), 70, 0, g,
                       segments=6, rings=3, roughness=0.15, rng=rng, jitter=0.15)  # fmt: skip
         self.meshes.append(m)
-        self.footprints.append(Footprint("poly", _hull(m.vertices), 70, base_z, base_z + height))
+        self.footprints.append(Footprint("crown", _hull(m.vertices), 70, base_z, base_z + height,
+                                         centre=(float(xy[0]), float(xy[1]), base_z + height * 0.45),
+                                         rz=height * 0.55))  # fmt: skip
         self.mark_disc(xy, radius * 0.8)
         self._count("bush")
 

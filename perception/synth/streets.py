@@ -174,8 +174,14 @@ def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float
             m = grid.get((i + di, j + dj))
             if m is not None:
                 links.append((k, m))
-    # Drop links at random while the network stays connected and no node is left alone.
+    # Drop links at random while the network stays connected and no node is left alone; links
+    # along the border stay, so border streets (and the streets leaving the world) don't end.
+    border = set()
+    for (i, j), k in grid.items():
+        if any((i + di, j + dj) in outside for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))):
+            border.add(k)
     order = rng.permutation(len(links))
+    order = [li for li in order if not (links[li][0] in border and links[li][1] in border)]
     alive = np.ones(len(links), bool)
     n_drop = int(style.drop_prob * len(links))
     dropped = 0
@@ -380,9 +386,47 @@ def _uturn(net: RoadNetwork, ei: int, forward: bool, node: int) -> tuple[np.ndar
     return np.concatenate([s_in, arc[1:-1], s_out]), ls
 
 
-def plan_route(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> np.ndarray:
+def _turn(net: RoadNetwork, node: int, lane_in: np.ndarray, lane_out: np.ndarray, e_in: Edge,
+          e_out: Edge, corner_r: float) -> tuple[float, float, np.ndarray]:  # fmt: skip
+    """The curve from one lane into the next at ``node``: a near-circular arc tangent to both
+    lane lines, its radius set by the curb fillet for right turns (so the car follows the
+    corner) and roomy for left turns. Returns (lane length to cut before the node, lane length
+    to skip after it, arc points)."""
+    d_in, d_out = _dir_near(lane_in, at_end=True), _dir_near(lane_out, at_end=False)
+    a, b = lane_in[-1], lane_out[0]
+    cross = float(d_in[0] * d_out[1] - d_in[1] * d_out[0])
+    theta = float(np.arccos(np.clip(np.dot(d_in, d_out), -1.0, 1.0)))
+    lim_in, lim_out = 0.45 * e_in.length, 0.45 * e_out.length
+    if theta < 0.15:  # straight on
+        c_in, c_out = min(3.0, lim_in), min(3.0, lim_out)
+        p0 = a - d_in * c_in
+        p3 = b + d_out * c_out
+        k = 0.35 * float(np.hypot(*(p3 - p0)))
+        return c_in, c_out, _bezier(p0, p0 + d_in * k, p3 - d_out * k, p3, 20)[1:-1]
+    # Where the two lane lines cross: a + d_in t = b + d_out u.
+    m = np.column_stack([d_in, -d_out])
+    t_x, u_x = np.linalg.solve(m, b - a)
+    o_in, o_out = 0.5 * e_in.lane_w, 0.5 * e_out.lane_w
+    if cross < 0:  # right turn: hug the curb fillet
+        radius = corner_r + min(e_in.road_hw - o_in, e_out.road_hw - o_out) - 0.2
+        radius = max(radius, 4.5)
+    else:
+        radius = max(corner_r + 4.0, 8.0)
+    tl = radius * np.tan(min(theta, 2.6) / 2)
+    c_in = float(np.clip(tl - t_x, 1.0, lim_in))
+    c_out = float(np.clip(tl + u_x, 1.0, lim_out))
+    p0 = a - d_in * c_in
+    p3 = b + d_out * c_out
+    k = (4.0 / 3.0) * np.tan(min(theta, 2.6) / 4) * radius
+    k = float(min(k, 0.6 * np.hypot(*(p3 - p0))))
+    return c_in, c_out, _bezier(p0, p0 + d_in * k, p3 - d_out * k, p3, 40)[1:-1]
+
+
+def plan_route(net: RoadNetwork, rng: np.random.Generator, length_m: float,
+               corner_r: float = 6.0) -> np.ndarray:  # fmt: skip
     """A smooth drive (dense polyline, ~0.25 m spacing, metres) of at least ``length_m``
-    through the network: right-hand lanes, Bezier turns at junctions, U-turns in bulbs."""
+    through the network: right-hand lanes, arcs at junctions, U-turns in bulbs.
+    ``corner_r`` is the curb fillet radius at junctions (metres)."""
     cand = [i for i, e in enumerate(net.edges) if e.length > 30 and not e.stub]
     ei = int(rng.choice(cand if cand else np.arange(len(net.edges))))
     forward = bool(rng.random() < 0.5)
@@ -392,15 +436,11 @@ def plan_route(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> n
     recent: list[int] = []
     while total < length_m + 20.0:
         e = net.edges[ei]
-        n_from, n_to = (e.a, e.b) if forward else (e.b, e.a)
+        n_to = e.b if forward else e.a
         lane = _lane(net, ei, forward)
-        c_end = net.clearance(n_to)
-        dead = n_to in net.bulbs
-        if dead:
+        if n_to in net.bulbs:
             turn, ls = _uturn(net, ei, forward, n_to)
-            c_end = ls + net.edges[ei].lane_w * 0  # lane ends where the U-turn starts
-        if dead:
-            seg = _trim(lane, start_cut, c_end)
+            seg = _trim(lane, start_cut, ls)  # the lane ends where the U-turn starts
             pieces.append(seg)
             pieces.append(turn)
             nxt, nfwd = ei, not forward
@@ -422,19 +462,11 @@ def plan_route(net: RoadNetwork, rng: np.random.Generator, length_m: float) -> n
             wts = np.array(weights)
             nxt, nfwd = options[int(rng.choice(len(options), p=wts / wts.sum()))]
             nxt_full = _lane(net, nxt, nfwd)
-            tout = _dir_near(nxt_full, at_end=False)
-            # Clear the junction, and leave room for a turn radius of ~8 m on sharp bends.
-            theta = float(np.arccos(np.clip(np.dot(tin, tout), -1.0, 1.0)))
-            c = max(net.clearance(n_to), 8.0 * np.tan(min(theta, 2.4) / 2))
-            c = min(c, 0.45 * e.length, 0.45 * net.edges[nxt].length)
-            seg = _trim(lane, start_cut, c)
+            c_in, c_out, arc = _turn(net, n_to, lane, nxt_full, e, net.edges[nxt], corner_r)
+            seg = _trim(lane, start_cut, c_in)
             pieces.append(seg)
-            start_cut = c
-            nxt_lane = _trim(nxt_full, start_cut, 0.0)
-            p0, p3 = seg[-1], nxt_lane[0]
-            t0, t3 = _tangent(seg, at_end=True), _tangent(nxt_lane, at_end=False)
-            k = 0.5 * float(np.hypot(*(p3 - p0)))
-            pieces.append(_bezier(p0, p0 + t0 * k, p3 - t3 * k, p3, 30)[1:-1])
+            start_cut = c_out
+            pieces.append(arc)
         total += sum(float(np.hypot(*np.diff(pp, axis=0).T).sum()) for pp in pieces[-2:])
         recent = (recent + [ei])[-6:]
         ei, forward = nxt, nfwd

@@ -66,7 +66,7 @@ class VoxelGTConfig:
     scan_min_range_m: float = 2.5
     scan_max_range_m: float = 70.0
     visibility_spacing_m: float = 10.0  # sensor positions tested for .invalid: ~this apart
-    angle_res_deg: float = 0.1  # z-buffer bin size
+    angle_res_deg: float = 0.15  # z-buffer bin size
     occluder_radius: float = 0.6  # voxels; angular footprint of an occupied voxel
     margin: float = 1.0  # voxels; an occluder must be this much nearer than the query
 

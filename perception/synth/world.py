@@ -10,12 +10,13 @@
 World frame: metres, x east, y north, z up, road surface at z = 0, the world is the square
 [0, size_m]^2. Velodyne poses from ``drive`` put the sensor 1.73 m above the road.
 
-Truth BEV rule (matches a top-down collapse of SemanticKITTI voxels): a cell takes the class
-of the highest thing in its column below the voxel grid's ceiling (``CEILING_M`` = 6.13 m
-above the road, i.e. z = 4.4 m in the velodyne frame); things lying wholly above it are
-ignored. So tree crowns (which reach below the ceiling) hide their trunks and whatever stands
-under them, buildings show as building, fences as fence. Thin things are drawn at least
-0.2 m wide. ``truth_bev`` samples the truth raster at twice the grid's resolution and keeps,
+Truth BEV rule (the project's ``perception.bev`` rule, ``BevConfig.z_max``): a cell takes the
+class of the highest thing in its column below the height ceiling (``CEILING_M`` = 1.73 m +
+z_max above the road, 2.73 m by default); what lies wholly above it is ignored. So a crown
+that hangs below the ceiling shows as vegetation (only the part of the ellipsoid below the
+ceiling, which hides the trunk), a higher crown shows its trunk and the ground under it,
+buildings show as building, fences as fence, sign panels only where they reach below the
+ceiling. Thin things are drawn at least 0.2 m wide. ``truth_bev`` samples the truth raster at twice the grid's resolution and keeps,
 per cell, the highest-priority class of its four samples (obstacles over free space) so thin
 obstacles never break up.
 """
@@ -28,6 +29,7 @@ from dataclasses import asdict, dataclass, field, replace
 import cv2
 import numpy as np
 
+from perception.bev import BevConfig
 from perception.grid import GridSpec
 from perception.labels import raw_to_train
 from perception.synth.ground import GroundLayers, marking_mesh, paint_ground
@@ -39,7 +41,7 @@ from perception.synth.streets import RoadNetwork, StreetStyle, generate_network,
 __all__ = ["WorldConfig", "PRESETS", "World", "SENSOR_HEIGHT_M", "CEILING_M", "RASTER_RES"]
 
 SENSOR_HEIGHT_M = 1.73
-CEILING_M = SENSOR_HEIGHT_M + 4.4
+CEILING_M = SENSOR_HEIGHT_M + BevConfig().z_max  # the BEV's height ceiling, above the road
 RASTER_RES = 0.1
 
 # Priority for the 2x2 pooling in truth_bev: free classes lowest, tall obstacles highest.
@@ -98,12 +100,15 @@ class WorldConfig:
     passage_prob: float = 0.08  # per street: a footpath / alley into the block
     # Vegetation
     yard_tree_density: float = 1.2  # trees per 100 m^2 of open yard
-    bush_density: float = 1.0  # bushes per 100 m^2 of open yard
+    bush_density: float = 2.0  # bushes per 100 m^2 of open yard
     street_tree_prob: float = 0.7  # share of street sides with a row of trees
     street_tree_spacing_m: tuple[float, float] = (8.0, 14.0)
     tree_height_m: tuple[float, float] = (5.0, 14.0)
     crown_radius_m: tuple[float, float] = (2.0, 4.5)
     conifer_prob: float = 0.2
+    undergrowth_density: float = 3.0  # bushes per 100 m^2 in woods
+    front_shrub_density: float = 4.0  # bushes per 100 m^2 of front garden
+    side_hedge_share: float = 0.5  # side / back lot lines that are hedges, not fences
     hedge_prob: float = 0.6  # front line of a parcel is a hedge
     front_fence_prob: float = 0.25  # ... or a fence / low wall
     side_fence_prob: float = 0.6  # side and back lot lines
@@ -148,6 +153,7 @@ PRESETS: dict[str, WorldConfig] = {
         paved_yard_prob=0.8, yard_tree_density=0.15, bush_density=0.05,
         street_tree_prob=0.35, street_tree_spacing_m=(7.0, 12.0), conifer_prob=0.0,
         hedge_prob=0.02, front_fence_prob=0.05, side_fence_prob=0.3, parked_car_rate=0.75,
+        undergrowth_density=1.0, side_hedge_share=0.1, front_shrub_density=0.3,
         parcel_depth_m=40.0, backland_wood_prob=0.05, backland_building_prob=0.8,
         passage_prob=0.25,
         driveway_car_prob=0.2, truck_share=0.08, bicycle_rate=0.02, person_rate=0.02,
@@ -166,6 +172,7 @@ PRESETS: dict[str, WorldConfig] = {
         paved_yard_prob=0.15, yard_tree_density=0.5, bush_density=0.4,
         street_tree_prob=0.6, street_tree_spacing_m=(7.0, 12.0), conifer_prob=0.1,
         hedge_prob=0.35, front_fence_prob=0.35, side_fence_prob=0.6, parked_car_rate=0.6,
+        undergrowth_density=2.0, side_hedge_share=0.3, front_shrub_density=1.5,
         parcel_depth_m=38.0, backland_wood_prob=0.3, backland_building_prob=0.2,
         passage_prob=0.12,
         driveway_car_prob=0.4, truck_share=0.05, bicycle_rate=0.015, person_rate=0.01,
@@ -214,7 +221,7 @@ class World:
         t1 = time.perf_counter()
         ground_m = ground_mesh(layers.ground, layers.raised, frame, config.curb_height_m,
                                GROUND_ALBEDO, rng=rng)  # fmt: skip
-        mesh = SemanticMesh.concat([ground_m, marking_mesh(net, rng)] + scene.meshes)
+        mesh = SemanticMesh.concat([ground_m, marking_mesh(net, rng, float(size_m))] + scene.meshes)
         truth = paint_truth(layers, scene.footprints, frame, config.curb_height_m)
         t2 = time.perf_counter()
         stats = {
@@ -241,7 +248,7 @@ class World:
             raise ValueError(f"speed_mps and dt must be > 0, got {speed_mps}, {dt}")
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(int(rng))
         step = speed_mps * dt
-        path = plan_route(self.network, gen, (n_frames - 1) * step + 5.0)
+        path = plan_route(self.network, gen, (n_frames - 1) * step + 5.0, self.config.corner_radius_m)
         s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
         t = np.arange(n_frames) * step + 2.0
         x = np.interp(t, s, path[:, 0])
@@ -308,6 +315,8 @@ def paint_truth(layers: GroundLayers, footprints: list[Footprint], frame: Raster
             frame.fill_polygon(truth, fp.xy, tid)
         elif fp.kind == "disc":
             frame.fill_disc(truth, fp.xy[0], fp.size, tid)
+        elif fp.kind == "crown":
+            frame.fill_polygon(truth, fp.clipped(CEILING_M), tid)
         elif fp.kind == "line":
             frame.draw_polyline(truth, fp.xy, tid, fp.size)
         else:  # pragma: no cover - internal

@@ -82,6 +82,10 @@ __all__ = [
     "generate",
     "parse_sequences",
     "frame_name",
+    "sequence_world",
+    "sequence_speed",
+    "read_manifest",
+    "config_with",
 ]
 
 PRESET_NAMES: tuple[str, ...] = ("suburb", "downtown", "residential")
@@ -121,7 +125,7 @@ def default_world(preset: str, seed: int, size_m: float) -> WorldLike:
 class SynthConfig:
     """Everything that decides a generated data set (sizes in frames, metres, seconds)."""
 
-    frames_per_sequence: int = 1000
+    frames_per_sequence: int = 480
     preset: str = "mixed"
     seed: int = 0
     stereo: bool = True
@@ -159,6 +163,24 @@ class SynthConfig:
         d = asdict(self)
         d["bev_grid"] = self.bev_grid.to_dict()
         return json.loads(json.dumps(d))  # tuples -> lists, as they read back from JSON
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> SynthConfig:
+        """Inverse of ``to_json`` (e.g. the ``config`` of a sequence's ``synth.json``)."""
+
+        def tup(v: Any) -> Any:
+            return tuple(tup(x) for x in v) if isinstance(v, list) else v
+
+        flat = {
+            k: tup(v) for k, v in d.items() if k not in ("lidar", "camera", "voxel", "bev_grid")
+        }
+        return cls(
+            **flat,
+            lidar=LidarConfig(**{k: tup(v) for k, v in d["lidar"].items()}),
+            camera=StereoConfig(**{k: tup(v) for k, v in d["camera"].items()}),
+            voxel=VoxelGTConfig(**{k: tup(v) for k, v in d["voxel"].items()}),
+            bev_grid=GridSpec.from_dict(d["bev_grid"]),
+        )
 
 
 @dataclass(frozen=True)
@@ -250,6 +272,36 @@ def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
         atomic_write_text(path, json.dumps(manifest, indent=2) + "\n")
 
 
+def sequence_speed(cfg: SynthConfig, seq: int) -> float:
+    """The drive speed (m/s) of sequence ``seq``: drawn first from its drive stream."""
+    return float(sequence_rng(cfg.seed, seq, _STREAM_DRIVE).uniform(*cfg.speed_mps))
+
+
+def sequence_world(
+    cfg: SynthConfig, seq: int, make_world: MakeWorld = default_world
+) -> tuple[WorldLike, np.ndarray]:
+    """Regenerate sequence ``seq``'s world and its (N, 4, 4) velodyne poses in world
+    coordinates, deterministically from (cfg.seed, seq)."""
+    preset = preset_for_sequence(seq, cfg.preset)
+    n = cfg.frames_per_sequence
+    drive_rng = sequence_rng(cfg.seed, seq, _STREAM_DRIVE)
+    speed = float(drive_rng.uniform(*cfg.speed_mps))
+    world = make_world(preset, sequence_world_seed(cfg.seed, seq), cfg.world_size_for())
+    poses = np.asarray(world.drive(n, drive_rng, speed_mps=speed, dt=cfg.dt), dtype=np.float64)
+    if poses.shape != (n, 4, 4):
+        raise ValueError(f"world.drive returned poses of shape {poses.shape}, expected {(n, 4, 4)}")
+    return world, poses
+
+
+def read_manifest(seq_dir: str | Path) -> tuple[SynthConfig, dict[str, Any]]:
+    """(config, manifest) of a generated sequence folder, from its ``synth.json``."""
+    path = Path(seq_dir) / "synth.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (not a synthetic sequence?)")
+    manifest = json.loads(path.read_text(encoding="utf-8"))
+    return SynthConfig.from_json(manifest["config"]), manifest
+
+
 def generate_sequence(
     out: str | Path,
     seq: int,
@@ -266,8 +318,7 @@ def generate_sequence(
     paths = _Paths(seq_dir)
     preset = preset_for_sequence(seq, cfg.preset)
     n = cfg.frames_per_sequence
-    drive_rng = sequence_rng(cfg.seed, seq, _STREAM_DRIVE)
-    speed = float(drive_rng.uniform(*cfg.speed_mps))
+    speed = sequence_speed(cfg, seq)
     manifest = {
         "format_version": FORMAT_VERSION,
         "sequence": seq,
@@ -278,10 +329,7 @@ def generate_sequence(
     }
     _check_manifest(seq_dir / "synth.json", manifest)
 
-    world = make_world(preset, sequence_world_seed(cfg.seed, seq), cfg.world_size_for())
-    poses = np.asarray(world.drive(n, drive_rng, speed_mps=speed, dt=cfg.dt), dtype=np.float64)
-    if poses.shape != (n, 4, 4):
-        raise ValueError(f"world.drive returned poses of shape {poses.shape}, expected {(n, 4, 4)}")
+    world, poses = sequence_world(cfg, seq, make_world)
     calib = kitti_calib(cfg.camera)
     write_calib(seq_dir / "calib.txt", calib)
     write_poses(seq_dir / "poses.txt", cam_poses_from_velo(np.linalg.inv(poses[0]) @ poses, calib))

@@ -69,6 +69,7 @@ def scenarios(draw: st.DrawFn) -> dict:
         "cost": cost,
         "steps": steps,
         "cc": draw(st.booleans()),
+        "keys": draw(st.sampled_from(["deep", "paper"])),
         "seed": int(rng.integers(2**31)),
     }
 
@@ -82,7 +83,7 @@ def test_warmup() -> None:
 def test_same_cost_as_astar_after_every_change(sc: dict) -> None:
     occ, goal, robot, cost, cc = sc["occ"], sc["goal"], sc["robot"], sc["cost"], sc["cc"]
     rng = np.random.default_rng(sc["seed"])
-    planner = DStarLite(occ, goal, corner_cutting=cc, cell_cost=cost)
+    planner = DStarLite(occ, goal, corner_cutting=cc, cell_cost=cost, keys=sc["keys"])
     belief = occ.copy()
     path = check_against_astar(planner, belief, robot, cc, cost)
     for cells, values, move in sc["steps"]:
@@ -102,12 +103,13 @@ def test_same_cost_as_astar_after_every_change(sc: dict) -> None:
         path = check_against_astar(planner, belief, robot, cc, cost)
 
 
-def test_moving_along_the_path_without_changes_expands_nothing() -> None:
+@pytest.mark.parametrize("keys", ["deep", "paper"])
+def test_moving_along_the_path_without_changes_expands_nothing(keys: str) -> None:
     rng = np.random.default_rng(3)
     occ = rng.random((40, 50)) < 0.2
     start, goal = (0, 0), (39, 49)
     occ[start] = occ[goal] = False
-    planner = DStarLite(occ, goal)
+    planner = DStarLite(occ, goal, keys=keys)
     first = planner.search(start)
     assert first.path is not None and first.expansions > 0
     assert planner.search(start).expansions == 0
@@ -117,21 +119,45 @@ def test_moving_along_the_path_without_changes_expands_nothing() -> None:
         assert res.cost == pytest.approx(path_cost(first.path[i:]), abs=1e-9)
 
 
-def test_replan_after_a_local_change_is_cheaper_than_from_scratch() -> None:
+@pytest.mark.parametrize("keys", ["deep", "paper"])
+def test_replan_after_a_local_change_is_cheaper_than_from_scratch(keys: str) -> None:
     occ = np.zeros((80, 80), dtype=bool)
     occ[20:60, 40] = True  # a wall between robot and goal
     start, goal = (40, 10), (40, 70)
-    planner = DStarLite(occ, goal)
+    planner = DStarLite(occ, goal, keys=keys)
     planner.plan(start)
     # The robot discovers that the wall's lower end continues.
     belief = occ.copy()
     belief[60:65, 40] = True
     planner.update_belief(belief)
     inc = planner.search(start)
-    fresh = DStarLite(belief, goal).search(start)
+    fresh = DStarLite(belief, goal, keys=keys).search(start)
     ref = astar_search(belief, start, goal)
     assert inc.cost == pytest.approx(ref.cost, abs=1e-9)
     assert inc.expansions < fresh.expansions
+
+
+def test_deep_keys_expand_far_fewer_cells_on_open_ground() -> None:
+    # Start and goal not on a line: a wide band of cells ties on k1 with the robot.
+    occ = np.zeros((60, 60), dtype=bool)
+    deep = DStarLite(occ, (59, 30), keys="deep").search((0, 0))
+    paper = DStarLite(occ, (59, 30), keys="paper").search((0, 0))
+    ref = astar_search(occ, (0, 0), (59, 30)).cost
+    assert deep.cost == pytest.approx(ref, abs=1e-9) and paper.cost == pytest.approx(ref, abs=1e-9)
+    assert deep.expansions <= 2 * 60 < paper.expansions
+
+
+def test_copy_is_independent() -> None:
+    occ = np.zeros((20, 20), dtype=bool)
+    planner = DStarLite(occ, (19, 19))
+    planner.plan((0, 0))
+    twin = planner.copy()
+    twin.update_cells([(10, 10), (9, 9), (11, 11)], True)
+    assert not planner.occupied[10, 10] and twin.occupied[10, 10]
+    assert planner.search((0, 0)).expansions == 0  # untouched by the twin's change
+    blocked = twin.search((0, 0))
+    assert blocked.expansions > 0
+    assert blocked.cost == pytest.approx(astar_search(twin.occupied, (0, 0), (19, 19)).cost)
 
 
 def test_blocked_then_reopened() -> None:
@@ -219,6 +245,8 @@ def test_bad_inputs() -> None:
         DStarLite(np.zeros((5, 5)), (0, 0))
     with pytest.raises(ValueError, match="cell_cost"):
         DStarLite(occ, (0, 0), cell_cost=np.full((5, 5), 0.5))
+    with pytest.raises(ValueError, match="keys"):
+        DStarLite(occ, (0, 0), keys="fifo")
     # The goal turning into an obstacle is refused like A* refuses it.
     planner.update_cells([(4, 4)], True)
     with pytest.raises(ValueError, match="goal .* on an obstacle"):

@@ -339,6 +339,8 @@ GIF = b"GIF89a" + bytes(20)
         ("scan_as_text", (415, "scan")),
         ("left_as_pdf_type", (415, "left")),
         ("bev_wrong_size", (422, "bev")),
+        ("huge_png", (422, "left")),
+        ("huge_jpeg", (422, "right")),
         ("upload_too_big", (413, "scan")),
     ],
 )
@@ -419,6 +421,15 @@ def test_bad_input(client: TestClient, lidar_files, case: str, expect) -> None:
                  "right": ("r.png", png_bytes(right), "image/png")}  # fmt: skip
     elif case == "bev_wrong_size":
         files = {"bev": ("b.png", png_bytes(np.zeros((100, 100, 3), np.uint8)), "image/png")}
+    elif case in ("huge_png", "huge_jpeg"):
+        # Headers claiming 20000 x 20000 px: refused before anything is decoded.
+        png = bytearray(png_bytes(left))
+        png[16:24] = (20000).to_bytes(4, "big") * 2
+        jpg = bytearray(_jpeg(right))
+        sof = jpg.index(b"\xff\xc0")
+        jpg[sof + 5 : sof + 9] = (20000).to_bytes(2, "big") * 2
+        files = {"left": ("l.png", bytes(png) if case == "huge_png" else png_bytes(left)),
+                 "right": ("r.jpg", bytes(jpg) if case == "huge_jpeg" else png_bytes(right))}  # fmt: skip
     elif case == "upload_too_big":  # the session app allows 2 MB per file
         files = {**lidar_files, "scan": ("s.bin", bytes(16 * (2 * 1024 * 1024 // 16 + 1)))}
     if files is None:
@@ -498,3 +509,26 @@ def test_busy_pool_answers_503_with_retry_after(settings, lidar_files, monkeypat
         assert results and results[0].status_code == 200
         # The slot is free again.
         assert c.post("/plan", files=lidar_files, data=data).status_code == 200
+
+
+def test_images_without_labels_go_through_the_segmenter(tmp_path, settings) -> None:
+    import torch
+
+    from perception.segmentation.deeplab import build_deeplabv3plus
+
+    torch.manual_seed(0)
+    seg = tmp_path / "deeplab.pt"
+    torch.save(build_deeplabv3plus("mobilenet", num_classes=20).state_dict(), seg)
+    with_seg = settings.model_copy(
+        update={"seg_weights": seg, "seg_classes": "kitti", "warmup": False}
+    )
+    points, _ = tiny_scan()
+    small_left = np.random.default_rng(0).integers(0, 255, (48, 160, 3), dtype=np.uint8)
+    files = {"scan": ("s.bin", points.tobytes()), "left": ("l.png", png_bytes(small_left))}
+    with TestClient(create_app(with_seg)) as c:
+        wait_ready(c)
+        assert c.get("/readyz").json()["models"]["segmenter"]["loaded"]
+        # A scan with only a left image: the segmenter labels the pixels the points fall on.
+        r = c.post("/plan", files=files, data={"goal": "10,0", "unknown": "free"})
+        assert r.status_code == 200, r.text
+        assert r.json()["timings_ms"]["segmentation"] > 0

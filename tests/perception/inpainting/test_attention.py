@@ -104,3 +104,16 @@ def test_bad_shapes():
         ca(torch.zeros(1, 2, 7, 8), torch.zeros(1, 2, 7, 8), torch.zeros(1, 1, 7, 8))
     with pytest.raises(ValueError, match="shapes"):
         ca(torch.zeros(1, 2, 8, 8), torch.zeros(1, 2, 8, 8), torch.zeros(1, 1, 4, 4))
+
+
+def test_relaxed_sources_admit_partly_hole_patches_only_up_to_the_share():
+    h, w = 16, 16
+    hole = torch.zeros(1, 1, h, w)
+    hole[:, :, :, ::4] = 1  # every fourth column: a quarter of every patch footprint
+    strict = source_valid(hole, 2, 3)
+    relaxed = source_valid(hole, 2, 3, max_hole=0.5)
+    assert not strict.any() and relaxed.any()
+    assert not source_valid(torch.ones(1, 1, h, w), 2, 3, max_hole=0.5).any()
+    f = torch.randn(1, 2, h, w)
+    _, weights = ContextualAttention(rate=2, max_hole=0.5)(f, f, hole, return_weights=True)
+    assert (weights[~relaxed] == 0).all()

@@ -79,7 +79,7 @@ def test_inpaint_png_cli(export, tmp_path, capsys):
     write_png(src, render_bev(pair["input"], pair["mask"]))
     out, prob = tmp_path / "out.png", tmp_path / "prob.png"
     rc = main(["inpaint", "--input", str(src), "--out", str(out), "--weights", str(export),
-               "--prob", str(prob)])  # fmt: skip
+               "--prob", str(prob), "--precision", "bf16"])  # fmt: skip
     assert rc == 0
     classes, mask = read_bev_png(out)
     known = pair["input"] > 0
@@ -100,6 +100,6 @@ def test_train_cli(tiny_pairs, tmp_path, capsys):
     assert (run / "checkpoint.pt").is_file()
     assert main(args) == 2
     assert "--resume" in capsys.readouterr().err
-    assert main(args + ["--resume"]) == 0
+    assert main(args + ["--resume", "--bf16"]) == 0
     assert (run / "inpaint.pt").is_file() and (run / "log.csv").is_file()
     assert main(["train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r")]) == 2

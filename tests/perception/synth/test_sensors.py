@@ -30,7 +30,9 @@ from perception.synth.voxels import (
 from tests.perception.synth.toyworld import Part, ToyWorld, flat_world, toy_mesh
 
 H = 1.73
-QUIET = LidarConfig(range_noise_m=0.0, dropout=0.0, grazing_dropout=0.0, azimuth_steps=512)
+QUIET = LidarConfig(
+    range_noise_m=0.0, dropout=0.0, grazing_dropout=0.0, roughness=False, azimuth_steps=512
+)
 
 
 def pose_at(x: float = 0.0, y: float = 0.0, z: float = H, yaw: float = 0.0) -> np.ndarray:
@@ -100,7 +102,7 @@ def test_flat_ground_returns_lie_on_the_ring_radii(flat_scene: MeshScene) -> Non
 
 
 def test_ranges_noise_dropout_and_dark_surfaces(flat_scene: MeshScene) -> None:
-    cfg = LidarConfig(azimuth_steps=512)
+    cfg = LidarConfig(azimuth_steps=512, roughness=False)
     scan = simulate_scan(flat_scene, pose_at(), cfg, np.random.default_rng(1))
     r = np.linalg.norm(scan.points[:, :3], axis=1)
     assert r.min() >= cfg.min_range_m and r.max() <= cfg.max_range_m + 0.2
@@ -128,6 +130,19 @@ def test_ranges_noise_dropout_and_dark_surfaces(flat_scene: MeshScene) -> None:
     r_bright = np.linalg.norm(bright.points[:, :3], axis=1).max()
     assert r_dark < 0.8 * r_bright
     assert 25 < r_dark < 60
+
+
+def test_rough_surfaces_smear_grazing_rings() -> None:
+    cfg = LidarConfig(azimuth_steps=512, range_noise_m=0.0, dropout=0.0, grazing_dropout=0.0)
+    el = beam_elevations_deg(cfg)
+    spread = {}
+    for raw in (40, 72):  # smooth road vs rough grass
+        scan = simulate_scan(MeshScene(flat_world(raw=raw)), pose_at(), cfg, np.random.default_rng(2))
+        r = np.hypot(scan.points[:, 0], scan.points[:, 1])
+        ring = scan.beam == 20  # about -4.7 deg: a grazing ring ~21 m out
+        spread[raw] = (r[ring] - H / np.tan(np.deg2rad(-el[20]))).std()
+    # sigma_h / sin(4.7 deg): ~6 cm on road, ~0.5 m on grass
+    assert spread[40] < 0.1 < 0.3 < spread[72] < 0.8
 
 
 def test_labels_carry_class_and_instance(toy_scene: MeshScene, toy: ToyWorld) -> None:

@@ -33,7 +33,9 @@ from perception.synth.writer import (
     generate_sequence,
     parse_sequences,
     preset_for_sequence,
+    read_manifest,
     sequence_rng,
+    sequence_world,
 )
 from service.cli import main
 from tests.perception.synth.toyworld import ToyWorld
@@ -91,10 +93,8 @@ def test_layout_and_round_trip(written: Path) -> None:
     assert seq.image_size == (CAM.width, CAM.height)
 
     # scans and labels read back bit-exactly what the simulator makes for that frame
-    world = ToyWorld()
-    cfg_rng = sequence_rng(CFG.seed, 4, 3)
-    speed = float(cfg_rng.uniform(*CFG.speed_mps))
-    poses = world.drive(n, cfg_rng, speed_mps=speed, dt=0.1)
+    world, poses = sequence_world(CFG, 4, toy_world)
+    assert poses.shape == (n, 4, 4)
     scene = MeshScene(world.mesh)
     scans = [
         simulate_scan(scene, poses[f], CFG.lidar, sequence_rng(CFG.seed, 4, 1, f)) for f in range(n)
@@ -142,6 +142,7 @@ def test_layout_and_round_trip(written: Path) -> None:
     manifest = json.loads((d / "synth.json").read_text())
     assert manifest["sequence"] == 4 and manifest["preset"] == "suburb"
     assert manifest["config"]["lidar"]["azimuth_steps"] == 128
+    assert read_manifest(d) == (CFG, manifest)
 
 
 def test_deterministic_for_a_seed(tmp_path: Path, written: Path) -> None:
