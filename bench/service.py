@@ -126,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--unknown", default="inpaint", choices=("inpaint", "free", "occupied"))
     ap.add_argument("--goal", default="30,0", help="goal 'x,y' metres")
     args = ap.parse_args(argv)
+    # A terminated bench still runs its `finally`, which stops the server it started.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-service-"))
     weights = args.weights

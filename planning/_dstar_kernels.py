@@ -56,6 +56,12 @@ UNDER_MARGIN = 4.0 * TIE_EPS
 # break D* Lite's invariants, they only cost time.
 TOL_REL = 1e-10
 
+# Functions that never allocate are compiled without numba's reference counting (`_nrt=False`,
+# the private option numba uses for its own allocation-free helpers): every call between
+# compiled functions otherwise increfs and decrefs each array argument atomically, which took a
+# third of the search time (perf) and made an expansion ~4x slower than A*'s single-function loop.
+_NO_NRT = {"cache": True, "_nrt": False}
+
 # Neighbour order of `planning._astar_kernels.search` (straight moves first) is written out as
 # local tuples in each loop, as A* does: numba indexes a local tuple fast, while a module-level one
 # indexed through an inlined helper made path extraction ~6x slower.
@@ -102,7 +108,7 @@ def _h(start: int, u: int, width: int, h_scale: float) -> float:
     return _heuristic(HEURISTIC_OCTILE, h_scale, ur - sr, (u - ur * width) - (start - sr * width))
 
 
-@njit(cache=True)
+@njit(**_NO_NRT)
 def _sift_up(hk1, hk2, hnode, pos, i, k1, k2, node):  # pragma: no cover - compiled
     while i > 0:
         p = (i - 1) >> 2  # parent slot for ARITY == 4
@@ -120,7 +126,7 @@ def _sift_up(hk1, hk2, hnode, pos, i, k1, k2, node):  # pragma: no cover - compi
     pos[node] = i
 
 
-@njit(cache=True)
+@njit(**_NO_NRT)
 def _sift_down(hk1, hk2, hnode, pos, i, k1, k2, node, size):  # pragma: no cover - compiled
     while True:
         first = ARITY * i + 1
@@ -149,7 +155,7 @@ def _sift_down(hk1, hk2, hnode, pos, i, k1, k2, node, size):  # pragma: no cover
     pos[node] = i
 
 
-@njit(cache=True)
+@njit(**_NO_NRT)
 def _place(hk1, hk2, hnode, pos, i, k1, k2, node, size):  # pragma: no cover - compiled
     """Put `node` with key (k1, k2) into slot `i` (free or its own) and restore heap order."""
     if i > 0 and _key_less(k1, k2, hk1[(i - 1) >> 2], hk2[(i - 1) >> 2]):
@@ -158,7 +164,7 @@ def _place(hk1, hk2, hnode, pos, i, k1, k2, node, size):  # pragma: no cover - c
         _sift_down(hk1, hk2, hnode, pos, i, k1, k2, node, size)
 
 
-@njit(cache=True)
+@njit(**_NO_NRT)
 def _remove(hk1, hk2, hnode, pos, u, size):  # pragma: no cover - compiled
     i = pos[u]
     pos[u] = NOT_IN_HEAP
@@ -180,7 +186,7 @@ def calc_key(gu: float, ru: float, h: float, km: float, mode: int) -> tuple[floa
     return k1 - TIE_EPS * m, 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(**_NO_NRT)
 def _update_vertex(g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale, mode):
     """The paper's UpdateVertex: (re)key an inconsistent cell, drop a consistent one."""
     gu = g[u]
@@ -216,7 +222,7 @@ def _best_successor(state, cost, has_cost, width, g, u, corner_cutting):
     return best, arg
 
 
-@njit(cache=True)
+@njit(nogil=True, **_NO_NRT)
 def compute_shortest_path(
     state: np.ndarray,
     cost: np.ndarray,
@@ -316,7 +322,7 @@ def compute_shortest_path(
     return size, expansions
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def update_cells(
     state: np.ndarray,
     cost: np.ndarray,
@@ -428,7 +434,7 @@ def _walk(state, cost, has_cost, width, g, start, goal, corner_cutting, out):
     return length
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def extract_path(
     state: np.ndarray,
     cost: np.ndarray,

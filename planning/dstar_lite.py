@@ -212,9 +212,12 @@ class DStarLite:
             self.move_to(start)
         if self._robot is None:
             raise ValueError("no robot cell: pass start or call move_to first")
-        occ = self._state2d[1:-1, 1:-1]  # uint8 view, nonzero (BLOCKED) = obstacle
-        robot = _check_cell(self._robot, "start", occ)
-        _check_cell(self._goal, "goal", occ)
+        robot = self._robot  # checked against the grid by move_to
+        # astar's messages for a start or goal on an obstacle.
+        if self._belief[robot]:
+            raise ValueError(f"start {robot} is on an obstacle")
+        if self._belief[self._goal]:
+            raise ValueError(f"goal {self._goal} is on an obstacle")
         self._sync_km()
         s = self._flat(robot)
         self._size, expansions = _dk.compute_shortest_path(
@@ -265,8 +268,8 @@ class DStarLite:
         return (cell[0] + 1) * self._width + cell[1] + 1
 
     def _check_inside(self, cell: Sequence[int], name: str) -> Cell:
-        # astar's check on an all-free (zero-stride) grid: bounds and type only, same messages.
-        return _check_cell(cell, name, np.broadcast_to(False, self._shape))
+        # astar's check (type, bounds; same messages) on a stand-in grid with no obstacles.
+        return _check_cell(cell, name, _NoObstacles(self._shape))
 
     def _sync_km(self) -> None:
         """The paper's km += h(s_last, s_start); s_last = s_start, done before keys are made."""
@@ -307,6 +310,16 @@ class DStarLite:
         r, c = np.divmod(flat, self._width)
         self._belief[r - 1, c - 1] = self._state2d[r, c] == BLOCKED
         return int(flipped)
+
+
+class _NoObstacles:
+    """Looks like an all-free bool grid of ``shape`` to `planning.astar._check_cell`."""
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.shape = shape
+
+    def __getitem__(self, index: object) -> bool:
+        return False
 
 
 def warmup() -> None:

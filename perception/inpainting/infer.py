@@ -181,19 +181,18 @@ class Inpainter:
         pc, pm = pad_to_multiple(classes, mask, k * self.config.multiple)
         cc, cm = pool_map(pc, pm, k)
         done_c, probs_c = self.predict_working(cc, cm)
+        obst_c = np.clip(probs_c[OBSTACLE_CHANNELS.numpy()].sum(0), 0.0, 1.0)
         done_f = upsample(done_c, k)[:h, :w]
-        probs_f = upsample(probs_c, k)[:, :h, :w]
         known = classes > 0
         hole = mask & ~known
         outside = ~known & ~hole
         out = np.where(known, classes, np.where(hole, done_f, 0)).astype(np.uint8)
-        obst = probs_f[OBSTACLE_CHANNELS.numpy()].sum(0).astype(np.float32)
-        obst = np.clip(obst, 0.0, 1.0)
+        obst = upsample(obst_c.astype(np.float32), k)[:h, :w].copy()
         obst[known] = OBSTACLE_TRAIN[classes[known]].astype(np.float32)
         obst[outside] = np.nan
         probs = None
         if return_probs:
-            probs = probs_f.astype(np.float32, copy=True)
+            probs = upsample(probs_c, k)[:, :h, :w].astype(np.float32, copy=True)
             kr, kc = np.nonzero(known)
             probs[:, known] = 0.0
             probs[classes[known].astype(np.intp) - 1, kr, kc] = 1.0

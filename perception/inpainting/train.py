@@ -37,7 +37,7 @@ from perception.inpainting.checkpoint import (
     save_export,
     torch_save_atomic,
 )
-from perception.inpainting.config import InpaintConfig
+from perception.inpainting.config import NUM_CLASSES, InpaintConfig
 from perception.inpainting.data import (
     EpochBatchSampler,
     MaskConfig,
@@ -171,7 +171,7 @@ def _val_subset(files: list[Path], n: int) -> list[Path]:
 
 @torch.inference_mode()
 def validate(
-    model: InpaintNet, dataset: PairDataset, device: torch.device, batch: int
+    model: InpaintNet, dataset: PairDataset, device: torch.device, batch: int, bf16: bool = False
 ) -> tuple[float, float]:
     """(mIoU, obstacle IoU) inside the hole at the working resolution, no random masks."""
     was_training = model.training
@@ -180,7 +180,9 @@ def validate(
     loader = DataLoader(dataset, batch_size=batch, shuffle=False)
     for b in loader:
         c, m, t = b["classes"].to(device), b["mask"].to(device), b["target"]
-        pred = complete(c, m, model(c, m).refined).cpu()
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            logits = model(c, m).refined
+        pred = complete(c, m, logits.float()).cpu()
         hole = (b["mask"] & (b["classes"] == 0)).numpy()
         conf += confusion(pred.numpy(), t.numpy(), hole)
     model.train(was_training)
@@ -247,8 +249,6 @@ def train(
     critics: torch.nn.ModuleDict | None = None
     opt_d: torch.optim.Optimizer | None = None
     if adv:
-        from perception.inpainting.config import NUM_CLASSES
-
         critics = torch.nn.ModuleDict(
             {"global": Critic(NUM_CLASSES + 1, cfg.critic_width),
              "local": Critic(NUM_CLASSES + 1, cfg.critic_width)}
@@ -397,7 +397,7 @@ def train(
         n = max(sums.get("n", 0.0), 1.0)
         val_miou, val_obst = (float("nan"), float("nan"))
         if len(val_set):
-            val_miou, val_obst = validate(model, val_set, device, cfg.batch)
+            val_miou, val_obst = validate(model, val_set, device, cfg.batch, run.bf16)
         row = {
             "epoch": epoch + 1,
             "step": step,
