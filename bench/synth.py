@@ -238,22 +238,20 @@ def _preview(
     title: str,
 ) -> np.ndarray:  # noqa: ANN001
     """One PNG: scan BEV (with the inpaint mask) | voxel GT BEV | world truth, and below the
-    stereo pair at half resolution. BEVs drawn 2x (nearest), forward to the right."""
+    stereo pair at 15/32 resolution. BEVs drawn 1.5x (nearest), forward to the right."""
     import cv2
 
     def big(rgb: np.ndarray) -> np.ndarray:
-        return cv2.resize(rgb, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+        return cv2.resize(rgb, None, fx=1.5, fy=1.5, interpolation=cv2.INTER_NEAREST)
 
-    gap = np.full((512, 8, 3), 255, np.uint8)
+    gap = np.full((384, 8, 3), 255, np.uint8)
     top = np.concatenate([
         _label(big(render_bev(scan_bev.classes, scan_bev.mask)), f"{title}: scan BEV"), gap,
         _label(big(render_bev(vox_bev)), "voxel ground truth (camera view)"), gap,
         _label(big(render_bev(truth)), "world truth"),
     ], axis=1)  # fmt: skip
-    half = [
-        cv2.resize(im, (im.shape[1] // 2, im.shape[0] // 2), interpolation=cv2.INTER_AREA)
-        for im in (left, right)
-    ]
+    half = [cv2.resize(im, (im.shape[1] * 15 // 32, im.shape[0] * 15 // 32), interpolation=cv2.INTER_AREA)
+            for im in (left, right)]  # fmt: skip
     bottom = np.concatenate([_label(half[0], "image_2"), np.full((half[0].shape[0], 8, 3), 255, np.uint8),
                              _label(half[1], "image_3")], axis=1)  # fmt: skip
     w = max(top.shape[1], bottom.shape[1])
@@ -262,6 +260,21 @@ def _preview(
         return np.pad(im, ((0, 0), (0, w - im.shape[1]), (0, 0)), constant_values=255)
 
     return np.concatenate([pad(top), np.full((8, w, 3), 255, np.uint8), pad(bottom)], axis=0)
+
+
+def _write_preview_png(path: Path, rgb: np.ndarray) -> None:
+    """A 256-colour palette PNG (previews live in git: ~4x smaller than full RGB)."""
+    import io
+
+    from PIL import Image
+
+    from perception.atomic import atomic_write_bytes
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).quantize(256, method=Image.Quantize.MEDIANCUT).save(
+        buf, format="PNG", optimize=True
+    )
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _class_chart(counts: dict[str, np.ndarray], path: Path) -> None:
@@ -275,16 +288,20 @@ def _class_chart(counts: dict[str, np.ndarray], path: Path) -> None:
     ids = np.arange(1, 20)
     fig, ax = plt.subplots(figsize=(10, 4.2), dpi=110)
     width = 0.8 / len(counts)
-    for n, (name, c) in enumerate(counts.items()):
+    for n, c in enumerate(counts.values()):
         share = c[1:] / max(c[1:].sum(), 1)
         ax.bar(ids + (n - (len(counts) - 1) / 2) * width, np.where(share > 0, share, np.nan), width,
                color=TRAIN_RGB[1:] / 255.0, edgecolor="black", linewidth=0.5,
-               hatch=["", "//", ".."][n % 3], label=name)  # fmt: skip
+               hatch=["", "//", ".."][n % 3])  # fmt: skip
     ax.set_yscale("log")
     ax.set_xticks(ids, [TRAIN_NAMES[i] for i in ids], rotation=60, ha="right")
     ax.set_ylabel("share of labelled BEV cells")
-    ax.set_title("Class distribution of the synthetic BEVs")
-    ax.legend()
+    ax.set_title("Class distribution of the synthetic BEVs (bars in the class colours)")
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor="white", edgecolor="black", hatch=["", "//", ".."][n % 3], label=name)
+               for n, name in enumerate(counts)]  # fmt: skip
+    ax.legend(handles=handles, loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -337,6 +354,7 @@ def run_stats(a: argparse.Namespace) -> None:
             rows.setdefault(manifest["preset"], []).append({
                 "unobserved": bev.mask.sum() / max(hull.sum(), 1),
                 "hull": int(hull.sum()),
+                "observed": int(bev.observed.sum()),
                 "obst_obs": float(OBSTACLE_TRAIN[obs].mean()) if len(obs) else 0.0,
                 "obst_gt": float(OBSTACLE_TRAIN[gt[gt > 0]].mean()) if (gt > 0).any() else 0.0,
                 "gt_in_hull": float((gt[hull] > 0).mean()) if hull.any() else 0.0,
@@ -346,14 +364,14 @@ def run_stats(a: argparse.Namespace) -> None:
             if img_dir and f == mid and not a.resimulate_azimuth:
                 panel = _preview(bev, gt, truth, seq.image(f, 2), seq.image(f, 3),
                                  f"seq {sd.name} ({manifest['preset']}) frame {f}")  # fmt: skip
-                write_png(img_dir / f"synth_seq{sd.name}.png", panel)
+                _write_preview_png(img_dir / f"synth_seq{sd.name}.png", panel)
     print(
         f"\n### Single-scan BEV statistics ({root}, {'re-simulated at ' + str(a.resimulate_azimuth) + ' az' if a.resimulate_azimuth else 'scans as written'})\n"
     )
     print(
-        "| preset | frames | unobserved share of hull, mean (std) [min, max] | hull cells | obstacle share of observed | obstacle share of GT | GT cells in hull |"
+        "| preset | frames | unobserved share of hull, mean (std) [min, max] | hull cells | observed cells | obstacle share of observed | obstacle share of GT | GT cells in hull |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     everything = [r for rs in rows.values() for r in rs]
     for name, rs in [*sorted(rows.items()), ("all", everything)]:
         u = np.array([r["unobserved"] for r in rs])
@@ -362,7 +380,7 @@ def run_stats(a: argparse.Namespace) -> None:
             return float(np.mean([r[key] for r in rs]))
 
         print(f"| {name} | {len(rs)} | {u.mean():.1%} ({u.std():.1%}) [{u.min():.1%}, {u.max():.1%}] | "
-              f"{m('hull'):.0f} | {m('obst_obs'):.0%} | {m('obst_gt'):.0%} | {m('gt_in_hull'):.0%} |")  # fmt: skip
+              f"{m('hull'):.0f} | {m('observed'):.0f} | {m('obst_obs'):.0%} | {m('obst_gt'):.0%} | {m('gt_in_hull'):.0%} |")  # fmt: skip
     from perception.labels import TRAIN_NAMES
 
     for name, c in counts.items():

@@ -102,3 +102,14 @@ def test_config_roundtrip_and_validation():
         InpaintConfig(width=3)
     with pytest.raises(ValueError, match="unknown InpaintConfig field"):
         InpaintConfig.from_dict({"widht": 8})
+
+
+def test_samples_in_a_batch_are_independent():
+    # each sample has its own mask; the grouped attention must not mix samples
+    net = InpaintNet(TINY).eval()
+    c, m = _batch(3, 32, 32, unknown_share=0.3)
+    with torch.no_grad():
+        full = net(c, m).refined
+        for i in range(3):
+            one = net(c[i : i + 1], m[i : i + 1]).refined
+            assert torch.allclose(full[i : i + 1], one, atol=1e-5)
