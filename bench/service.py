@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stereo-requests", type=int, default=12, help="requests for stereo")
     ap.add_argument("--clients", type=int, default=4, help="concurrent clients")
     ap.add_argument("--workers", type=int, default=2, help="server plan workers")
-    ap.add_argument("--torch-threads", type=int, default=None, help="server torch threads")
+    ap.add_argument("--torch-threads", type=int, default=1, help="server torch threads (1)")
     ap.add_argument("--weights", type=Path, default=None, help="inpainting checkpoint")
     ap.add_argument("--unknown", default="inpaint", choices=("inpaint", "free", "occupied"))
     ap.add_argument("--goal", default="30,0", help="goal 'x,y' metres")
@@ -145,8 +145,7 @@ def main(argv: list[str] | None = None) -> int:
            "--log-level", "warning"]  # fmt: skip
     if weights is not None:
         cmd += ["--weights", str(weights)]
-    if args.torch_threads:
-        cmd += ["--torch-threads", str(args.torch_threads)]
+    cmd += ["--torch-threads", str(args.torch_threads)]
     server = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True)
     try:
         deadline = time.monotonic() + 120

@@ -73,9 +73,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     serve.add_argument("--device", default="cpu", help="torch device (cpu)")
     serve.add_argument(
         "--torch-threads",
-        type=_positive(int, 1),
-        default=None,
-        help="torch.set_num_threads at start-up (default: torch's choice)",
+        type=_positive(int, 0),
+        default=1,
+        help="torch intra-op threads (default 1: scale with --workers and replicas; 2 threads "
+        "on 2 busy cores made inpainting ~8x slower); 0 = torch's default",
     )
     serve.add_argument(
         "--max-upload-mb",
@@ -152,7 +153,7 @@ def run_serve(args: argparse.Namespace) -> int:
         workers=args.workers,
         queue=args.queue,
         max_upload_mb=args.max_upload_mb,
-        torch_threads=args.torch_threads,
+        torch_threads=args.torch_threads or None,
     )
     # The service's own messages (model loading) in uvicorn's style, at uvicorn's level.
     logging.basicConfig(

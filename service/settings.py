@@ -49,7 +49,14 @@ class ServiceSettings(BaseModel):
     )
     max_upload_mb: float = Field(default=20.0, gt=0, description="Limit per uploaded file, MB.")
     torch_threads: int | None = Field(
-        default=None, ge=1, le=256, description="torch.set_num_threads at start-up (None: keep)."
+        default=1,
+        ge=1,
+        le=256,
+        description=(
+            "torch.set_num_threads at start-up (None: torch's default, one per core). One "
+            "thread per plan worker: scale with workers and replicas, not intra-op threads "
+            "(on a shared 2-core box 2 threads took ~1 s per inpainting, 1 thread ~130 ms)."
+        ),
     )
     retry_after_s: int = Field(
         default=1, ge=1, le=3600, description="Retry-After seconds sent with a 503 when busy."

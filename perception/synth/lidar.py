@@ -123,7 +123,15 @@ NIR_REFLECTIVITY: dict[int, float] = {
 _DEFAULT_NIR = 0.3
 # Surface roughness (m, 1 sigma of the height of what a beam hits about the modelled plane):
 # the mesh is flat where real grass, bushes and gravel are not.
-ROUGHNESS_M: dict[int, float] = {40: 0.005, 44: 0.01, 48: 0.01, 49: 0.02, 60: 0.005, 70: 0.08, 72: 0.04}
+ROUGHNESS_M: dict[int, float] = {
+    40: 0.005,
+    44: 0.01,
+    48: 0.01,
+    49: 0.02,
+    60: 0.005,
+    70: 0.08,
+    72: 0.04,
+}
 _ROUGH_LUT = np.zeros(1 << 16, dtype=np.float32)
 for _raw, _sig in ROUGHNESS_M.items():
     _ROUGH_LUT[_raw] = _sig
@@ -196,7 +204,9 @@ def _transform(p, rot, trans):  # noqa: ANN001, ANN202
     return out
 
 
-def transform_points(points: np.ndarray, rot: np.ndarray, trans: np.ndarray | None = None) -> np.ndarray:
+def transform_points(
+    points: np.ndarray, rot: np.ndarray, trans: np.ndarray | None = None
+) -> np.ndarray:
     """(N, 3) -> (N, 3) float32 ``rot @ p + trans``. A compiled loop: numpy's BLAS matmul of
     an (N, 3) by (3, 3) product gains nothing and its threads stall on a busy machine."""
     p = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float32)
@@ -264,7 +274,9 @@ def simulate_scan(
     # moves the return by h / cos(incidence) along the ray (rings on grass smear radially).
     if cfg.roughness:
         h = scene.tri_roughness[tri] * bump
-        rough_dr = np.clip(h / np.maximum(cos_inc, 0.05), -cfg.max_roughness_shift_m, cfg.max_roughness_shift_m)
+        rough_dr = np.clip(
+            h / np.maximum(cos_inc, 0.05), -cfg.max_roughness_shift_m, cfg.max_roughness_shift_m
+        )
     else:
         rough_dr = 0.0
     r = rng_t + rough_dr + cfg.range_noise_m * noise

@@ -290,6 +290,14 @@ def sequence_world(
     poses = np.asarray(world.drive(n, drive_rng, speed_mps=speed, dt=cfg.dt), dtype=np.float64)
     if poses.shape != (n, 4, 4):
         raise ValueError(f"world.drive returned poses of shape {poses.shape}, expected {(n, 4, 4)}")
+    # The roads are flat (z = 0): a sensor elsewhere than the lidar's mount means the world and
+    # the sensor model disagree about the contract.
+    height = poses[:, 2, 3]
+    if np.abs(height - cfg.lidar.mount_height_m).max() > 0.5:
+        raise ValueError(
+            f"world.drive puts the lidar {height.min():.2f}-{height.max():.2f} m above z = 0, "
+            f"LidarConfig.mount_height_m is {cfg.lidar.mount_height_m} m"
+        )
     return world, poses
 
 

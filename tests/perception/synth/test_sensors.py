@@ -137,7 +137,9 @@ def test_rough_surfaces_smear_grazing_rings() -> None:
     el = beam_elevations_deg(cfg)
     spread = {}
     for raw in (40, 72):  # smooth road vs rough grass
-        scan = simulate_scan(MeshScene(flat_world(raw=raw)), pose_at(), cfg, np.random.default_rng(2))
+        scan = simulate_scan(
+            MeshScene(flat_world(raw=raw)), pose_at(), cfg, np.random.default_rng(2)
+        )
         r = np.hypot(scan.points[:, 0], scan.points[:, 1])
         ring = scan.beam == 20  # about -4.7 deg: a grazing ring ~21 m out
         spread[raw] = (r[ring] - H / np.tan(np.deg2rad(-el[20]))).std()
