@@ -10,7 +10,9 @@ Folder layouts (``find_frames``):
 
 For each frame NAME it writes ``NAME.json`` (the response, without the panel) and ``NAME.png``
 (the panel), each atomically; a frame with both files is skipped, so a rerun resumes. A 503
-is retried with exponential backoff, honouring ``Retry-After``; so are connection errors.
+(busy, loading, or a proxy's) is retried with exponential backoff, honouring ``Retry-After``;
+so are connection errors. A 503 that names a field (a model the request needs is not loaded)
+is reported at once.
 Other errors are reported and the frame left undone. ``index.html`` lays out every finished
 frame: input BEV, completed BEV and obstacle map with the path (the panel), status and times.
 """
@@ -185,12 +187,15 @@ async def _post_frame(
                 atomic_write_json(json_path, body)  # last: its presence marks the frame done
                 result.ok, result.error, result.summary = True, None, _summary(body)
                 return result
+            err: dict = {}
             try:
-                err = resp.json().get("error", {})
+                err = resp.json().get("error", {}) or {}
                 result.error = f"{resp.status_code} {err.get('field')}: {err.get('reason')}"
-            except ValueError:
+            except (ValueError, AttributeError):
                 result.error = f"{resp.status_code}: {resp.text[:200]}"
-            if resp.status_code != 503:
+            # A 503 naming a field (e.g. unknown=inpaint without a loaded model) will not pass
+            # by waiting; a busy or still-loading service (or a proxy) names none.
+            if resp.status_code != 503 or err.get("field"):
                 return result
             retry_after = resp.headers.get("retry-after")
         if attempt <= cfg.retries:

@@ -81,6 +81,17 @@ def test_batch_client_retries_503_and_honours_retry_after(live_server: str, tmp_
     assert not res[0].ok and res[0].error.startswith("503") and res[0].attempts == 2
     assert not (tmp_path / "out2" / "000000.json").exists()
     assert "503" in (tmp_path / "out2" / "index.html").read_text()
+    # A 503 that names a field is not transient: no retry.
+    calls.clear()
+
+    def missing_model(request: httpx.Request) -> httpx.Response:
+        calls.append(1)
+        body = {"error": {"status": 503, "field": "unknown", "reason": "no model"}}
+        return httpx.Response(503, json=body)
+
+    res = run_client(find_frames(src), cfg, tmp_path / "out3",
+                     transport=httpx.MockTransport(missing_model))  # fmt: skip
+    assert not res[0].ok and res[0].attempts == 1 and len(calls) == 1
 
 
 def test_retry_delay_prefers_retry_after() -> None:
