@@ -233,12 +233,13 @@ def _preview(
     scan_bev,
     vox_bev: np.ndarray,
     truth: np.ndarray,
-    left: np.ndarray,
-    right: np.ndarray,
+    left: np.ndarray | None,
+    right: np.ndarray | None,
     title: str,
 ) -> np.ndarray:  # noqa: ANN001
     """One PNG: scan BEV (with the inpaint mask) | voxel GT BEV | world truth, and below the
-    stereo pair at 15/32 resolution. BEVs drawn 1.5x (nearest), forward to the right."""
+    stereo pair at 15/32 resolution (left out for samples made with ``--no-stereo``). BEVs
+    drawn 1.5x (nearest), forward to the right."""
     import cv2
 
     def big(rgb: np.ndarray) -> np.ndarray:
@@ -250,6 +251,8 @@ def _preview(
         _label(big(render_bev(vox_bev)), "voxel ground truth (camera view)"), gap,
         _label(big(render_bev(truth)), "world truth"),
     ], axis=1)  # fmt: skip
+    if left is None or right is None:
+        return top
     half = [cv2.resize(im, (im.shape[1] * 15 // 32, im.shape[0] * 15 // 32), interpolation=cv2.INTER_AREA)
             for im in (left, right)]  # fmt: skip
     bottom = np.concatenate([_label(half[0], "image_2"), np.full((half[0].shape[0], 8, 3), 255, np.uint8),
@@ -362,7 +365,9 @@ def run_stats(a: argparse.Namespace) -> None:
             counts["voxel ground truth (camera view)"] += np.bincount(gt.ravel(), minlength=20)
             counts["world truth (whole grid)"] += np.bincount(truth.ravel(), minlength=20)
             if img_dir and f == mid and not a.resimulate_azimuth:
-                panel = _preview(bev, gt, truth, seq.image(f, 2), seq.image(f, 3),
+                stereo = (sd / "image_2" / f"{f:06d}.png").is_file()
+                panel = _preview(bev, gt, truth, seq.image(f, 2) if stereo else None,
+                                 seq.image(f, 3) if stereo else None,
                                  f"seq {sd.name} ({manifest['preset']}) frame {f}")  # fmt: skip
                 _write_preview_png(img_dir / f"synth_seq{sd.name}.png", panel)
     print(

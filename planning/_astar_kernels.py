@@ -8,18 +8,20 @@ search bookkeeping:
     0 = free, not yet reached     1 = open (in the heap)
     2 = closed (expanded)         3 = blocked (obstacle or padding)
 
-Open nodes live in an array-based 4-ary min-heap with decrease-key: parallel arrays of keys and
-nodes plus `pos[node]` (the node's heap slot), so each node is in the heap at most once and the
-heap never holds more than the number of cells: every array is allocated once per search, never
-grown (reassigning an array inside the loop makes numba refcount it on every iteration). Four
-children per node instead of two halve the depth of the sift-down that dominates the run time;
-on a 1024 x 1024 random grid it is about 1.4x faster than the binary heap.
+Open nodes live in the indexed 4-ary min-heap of `planning._heap` (decrease-key, at most one
+entry per node): every array is allocated once per search, never grown (reassigning an array
+inside the loop makes numba refcount it on every iteration).
+
+The neighbour tables `D_ROW` / `D_COL`, the heuristics and `trace_path` are shared with the
+Theta* and D* Lite kernels.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from planning._heap import sift_down, sift_up
 
 FREE = 0
 OPEN = 1
@@ -31,7 +33,9 @@ HEURISTIC_OCTILE = 1
 HEURISTIC_EUCLIDEAN = 2
 
 SQRT2 = float(np.sqrt(2.0))
-ARITY = 4  # children per heap node
+# The 8 neighbour steps, straight moves first: a fixed order makes tie-breaking deterministic.
+D_ROW = (-1, 1, 0, 0, -1, -1, 1, 1)
+D_COL = (0, 0, -1, 1, -1, 1, -1, 1)
 
 # Heap key = f - TIE_EPS * g: among equal f the deeper node (larger g) goes first. Exact f ties
 # are everywhere on a grid, and float rounding in g splits them at random (a plain (f, g) key
@@ -53,6 +57,22 @@ def _heuristic(kind: int, scale: float, dr: int, dc: int) -> float:
         lo = ar if ar < ac else ac
         return scale * ((ar + ac) + (SQRT2 - 2.0) * lo)
     return scale * np.sqrt(float(ar * ar + ac * ac))
+
+
+@njit(cache=True, nogil=True)
+def trace_path(parent: np.ndarray, goal: int) -> np.ndarray:
+    """The cells from the root of `parent` (-1 ends the chain) to `goal`, as int64 flat indices."""
+    length = 0
+    v = goal
+    while v != -1:
+        length += 1
+        v = parent[v]
+    path = np.empty(length, np.int64)
+    v = goal
+    for j in range(length - 1, -1, -1):
+        path[j] = v
+        v = parent[v]
+    return path
 
 
 # nogil: the service may plan from several worker threads at once.
@@ -81,9 +101,6 @@ def search(
     heap_key = np.empty(n, np.float64)
     heap_node = np.empty(n, np.int32)
     pos = np.empty(n, np.int32)
-    # Fixed neighbour order (straight moves first) makes tie-breaking deterministic.
-    d_row = (-1, 1, 0, 0, -1, -1, 1, 1)
-    d_col = (0, 0, -1, 1, -1, 1, -1, 1)
     goal_r = goal // width
     goal_c = goal - goal_r * width
     keep = 1.0 - TIE_EPS
@@ -91,9 +108,7 @@ def search(
     g[start] = 0.0
     parent[start] = -1
     state[start] = OPEN
-    heap_key[0] = 0.0
-    heap_node[0] = start
-    pos[start] = 0
+    sift_up(heap_key, heap_node, pos, 0, 0.0, start)
     size = 1
     expansions = 0
     found = False
@@ -102,31 +117,7 @@ def search(
         u = heap_node[0]
         size -= 1
         if size > 0:
-            # Pop: move the last entry to the root and sift it down.
-            key = heap_key[size]
-            node = heap_node[size]
-            i = 0
-            while True:
-                first = ARITY * i + 1
-                if first >= size:
-                    break
-                c = first
-                kc = heap_key[first]
-                end = first + ARITY if first + ARITY <= size else size
-                for j in range(first + 1, end):
-                    if heap_key[j] < kc:
-                        kc = heap_key[j]
-                        c = j
-                if not kc < key:
-                    break
-                heap_key[i] = heap_key[c]
-                w = heap_node[c]
-                heap_node[i] = w
-                pos[w] = i
-                i = c
-            heap_key[i] = key
-            heap_node[i] = node
-            pos[node] = i
+            sift_down(heap_key, heap_node, pos, 0, heap_key[size], heap_node[size], size)
         state[u] = CLOSED
         expansions += 1
         if u == goal:
@@ -136,8 +127,8 @@ def search(
         ur = u // width
         uc = u - ur * width
         for k in range(8):
-            dr = d_row[k]
-            dc = d_col[k]
+            dr = D_ROW[k]
+            dc = D_COL[k]
             v = u + dr * width + dc
             sv = state[v]
             if sv >= CLOSED:  # closed or blocked (a consistent heuristic never reopens)
@@ -164,29 +155,8 @@ def search(
             parent[v] = u
             state[v] = OPEN
             key = ng * keep + _heuristic(heuristic, h_scale, ur + dr - goal_r, uc + dc - goal_c)
-            while i > 0:
-                p = (i - 1) >> 2  # parent slot for ARITY == 4
-                if not key < heap_key[p]:
-                    break
-                heap_key[i] = heap_key[p]
-                w = heap_node[p]
-                heap_node[i] = w
-                pos[w] = i
-                i = p
-            heap_key[i] = key
-            heap_node[i] = v
-            pos[v] = i
+            sift_up(heap_key, heap_node, pos, i, key, v)
 
     if not found:
         return np.inf, expansions, np.empty(0, np.int64)
-    length = 0
-    v = goal
-    while v != -1:
-        length += 1
-        v = parent[v]
-    path = np.empty(length, np.int64)
-    v = goal
-    for j in range(length - 1, -1, -1):
-        path[j] = v
-        v = parent[v]
-    return g[goal], expansions, path
+    return g[goal], expansions, trace_path(parent, goal)

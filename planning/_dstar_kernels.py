@@ -34,7 +34,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from planning._astar_kernels import BLOCKED, HEURISTIC_OCTILE, SQRT2, TIE_EPS, _heuristic
+from planning._astar_kernels import (
+    BLOCKED,
+    D_COL,
+    D_ROW,
+    HEURISTIC_OCTILE,
+    SQRT2,
+    TIE_EPS,
+    _heuristic,
+)
 
 ARITY = 4
 NOT_IN_HEAP = -1
@@ -61,10 +69,6 @@ TOL_REL = 1e-10
 # compiled functions otherwise increfs and decrefs each array argument atomically, which took a
 # third of the search time (perf) and made an expansion ~4x slower than A*'s single-function loop.
 _NO_NRT = {"cache": True, "_nrt": False}
-
-# Neighbour order of `planning._astar_kernels.search` (straight moves first) is written out as
-# local tuples in each loop, as A* does: numba indexes a local tuple fast, while a module-level one
-# indexed through an inlined helper made path extraction ~6x slower.
 
 
 @njit(cache=True, inline="always")
@@ -206,15 +210,13 @@ def _update_vertex(g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_sc
 @njit(cache=True, inline="always")
 def _best_successor(state, cost, has_cost, width, g, u, corner_cutting):
     """min over moves u -> v of c(u, v) + g(v), and the first v (in neighbour order) reaching it."""
-    d_row = (-1, 1, 0, 0, -1, -1, 1, 1)
-    d_col = (0, 0, -1, 1, -1, 1, -1, 1)
     best = INF
     arg = -1
     for k in range(8):
-        c = edge_cost(state, cost, has_cost, width, u, d_row[k], d_col[k], corner_cutting)
+        c = edge_cost(state, cost, has_cost, width, u, D_ROW[k], D_COL[k], corner_cutting)
         if c == INF:
             continue
-        v = u + d_row[k] * width + d_col[k]
+        v = u + D_ROW[k] * width + D_COL[k]
         val = c + g[v]
         if val < best:
             best = val
@@ -247,8 +249,6 @@ def compute_shortest_path(
     An expansion is a cell taken off the queue and made consistent (g := rhs) or
     underconsistent-reset (g := inf); re-keying a stale entry is not counted.
     """
-    d_row = (-1, 1, 0, 0, -1, -1, 1, 1)
-    d_col = (0, 0, -1, 1, -1, 1, -1, 1)
     expansions = 0
     while size > 0:
         gs = g[start]
@@ -279,8 +279,8 @@ def compute_shortest_path(
             # The hot loop: edge_cost written out (u is free here; the move s -> u passes the
             # same two corner cells as u -> s, and its cost adds the same two cell costs).
             for k in range(8):
-                dr = d_row[k]
-                dc = d_col[k]
+                dr = D_ROW[k]
+                dc = D_COL[k]
                 s = u + dr * width + dc
                 if s == goal or state[s] == BLOCKED:
                     continue
@@ -305,10 +305,10 @@ def compute_shortest_path(
             g[u] = INF
             expansions += 1
             for k in range(8):
-                c = edge_cost(state, cost, has_cost, width, u, d_row[k], d_col[k], corner_cutting)
+                c = edge_cost(state, cost, has_cost, width, u, D_ROW[k], D_COL[k], corner_cutting)
                 if c == INF:
                     continue
-                s = u + d_row[k] * width + d_col[k]
+                s = u + D_ROW[k] * width + D_COL[k]
                 # rhs(s) is kept exactly equal to min over its moves of c + g, computed with
                 # the same float operations, so this equality test is exact.
                 if s != goal and rhs[s] == c + g_old:
@@ -393,8 +393,6 @@ def _walk(state, cost, has_cost, width, g, start, goal, corner_cutting, out):
 
     Returns the number of cells, or 0 when stuck or longer than the grid.
     """
-    d_row = (-1, 1, 0, 0, -1, -1, 1, 1)
-    d_col = (0, 0, -1, 1, -1, 1, -1, 1)
     n = state.size
     write = out.size > 0
     u = start
@@ -405,8 +403,8 @@ def _walk(state, cost, has_cost, width, g, start, goal, corner_cutting, out):
         best = INF
         arg = -1
         for k in range(8):
-            dr = d_row[k]
-            dc = d_col[k]
+            dr = D_ROW[k]
+            dc = D_COL[k]
             v = u + dr * width + dc
             gv = g[v]
             if gv == INF or state[v] == BLOCKED:

@@ -2,7 +2,7 @@
 
 Grid layout as in `planning._astar_kernels` (padded by one blocked cell, flattened row-major,
 width `cols + 2`; the same uint8 `state` codes FREE / OPEN / CLOSED / BLOCKED), the same
-neighbour order and corner rule for grid moves, and A*'s 4-ary heap with decrease-key over a
+neighbour order and corner rule for grid moves, and A*'s 4-ary heap (`planning._heap`) over a
 scalar key `g * (1 - TIE_EPS) + h` (deeper node first on f ties, as A*).
 """
 
@@ -11,15 +11,21 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from planning._astar_kernels import BLOCKED, CLOSED, OPEN, SQRT2, TIE_EPS
+from planning._astar_kernels import (
+    BLOCKED,
+    CLOSED,
+    D_COL,
+    D_ROW,
+    OPEN,
+    SQRT2,
+    TIE_EPS,
+    trace_path,
+)
+from planning._heap import sift_down, sift_up
 
 # A closed cell is reopened only for a path shorter by more than this (relative): well above
 # float rounding, so rounding noise never reopens a cell.
 REOPEN_RTOL = 1e-12
-
-ARITY = 4
-D_ROW = (-1, 1, 0, 0, -1, -1, 1, 1)
-D_COL = (0, 0, -1, 1, -1, 1, -1, 1)
 
 
 @njit(cache=True, nogil=True)
@@ -107,16 +113,12 @@ def search(
     heap_key = np.empty(n, np.float64)
     heap_node = np.empty(n, np.int32)
     pos = np.empty(n, np.int32)
-    goal_r = goal // width
-    goal_c = goal - goal_r * width
     keep = 1.0 - TIE_EPS
 
     g[start] = 0.0
     parent[start] = -1
     state[start] = OPEN
-    heap_key[0] = 0.0
-    heap_node[0] = start
-    pos[start] = 0
+    sift_up(heap_key, heap_node, pos, 0, 0.0, start)
     size = 1
     expansions = 0
     found = False
@@ -125,30 +127,7 @@ def search(
         u = heap_node[0]
         size -= 1
         if size > 0:
-            key = heap_key[size]
-            node = heap_node[size]
-            i = 0
-            while True:
-                first = ARITY * i + 1
-                if first >= size:
-                    break
-                c = first
-                kc = heap_key[first]
-                end = first + ARITY if first + ARITY <= size else size
-                for j in range(first + 1, end):
-                    if heap_key[j] < kc:
-                        kc = heap_key[j]
-                        c = j
-                if not kc < key:
-                    break
-                heap_key[i] = heap_key[c]
-                w = heap_node[c]
-                heap_node[i] = w
-                pos[w] = i
-                i = c
-            heap_key[i] = key
-            heap_node[i] = node
-            pos[node] = i
+            sift_down(heap_key, heap_node, pos, 0, heap_key[size], heap_node[size], size)
         state[u] = CLOSED
         expansions += 1
         if u == goal:
@@ -203,33 +182,9 @@ def search(
             g[v] = ng
             parent[v] = par
             state[v] = OPEN
-            vr = v // width
-            hr = float(vr - goal_r)
-            hc = float((v - vr * width) - goal_c)
-            key = ng * keep + np.sqrt(hr * hr + hc * hc)
-            while i > 0:
-                q = (i - 1) >> 2
-                if not key < heap_key[q]:
-                    break
-                heap_key[i] = heap_key[q]
-                w = heap_node[q]
-                heap_node[i] = w
-                pos[w] = i
-                i = q
-            heap_key[i] = key
-            heap_node[i] = v
-            pos[v] = i
+            key = ng * keep + _dist(width, v, goal)  # Euclidean heuristic
+            sift_up(heap_key, heap_node, pos, i, key, v)
 
     if not found:
         return np.inf, expansions, np.empty(0, np.int64)
-    length = 0
-    v = goal
-    while v != -1:
-        length += 1
-        v = parent[v]
-    path = np.empty(length, np.int64)
-    v = goal
-    for j in range(length - 1, -1, -1):
-        path[j] = v
-        v = parent[v]
-    return g[goal], expansions, path
+    return g[goal], expansions, trace_path(parent, goal)

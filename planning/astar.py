@@ -110,7 +110,6 @@ def astar_search(
 ) -> SearchResult:
     """Like `astar`, but also returns the path cost and the number of node expansions."""
     occ = _check_grid(occupied)
-    rows, cols = occ.shape
     s = _check_cell(start, "start", occ)
     t = _check_cell(goal, "goal", occ)
     if heuristic not in _HEURISTICS:
@@ -119,10 +118,7 @@ def astar_search(
     if s == t:
         return SearchResult(path=[s], cost=0.0, expansions=0)
 
-    width = cols + 2
-    state = np.full((rows + 2, width), _k.BLOCKED, dtype=np.uint8)
-    # bool -> uint8 is 0/1, times BLOCKED gives FREE/BLOCKED.
-    np.multiply(occ, _k.BLOCKED, out=state[1:-1, 1:-1], dtype=np.uint8, casting="unsafe")
+    state, width = _padded_state(occ)
     cost, expansions, flat = _k.search(
         state.reshape(-1),
         cost_flat if cost_flat is not None else _NO_COST,
@@ -207,6 +203,17 @@ def _check_cell(cell: Sequence[int], name: str, occ: np.ndarray) -> Cell:
     if occ[r, c]:
         raise ValueError(f"{name} {(r, c)} is on an obstacle")
     return (int(r), int(c))
+
+
+def _padded_state(occ: np.ndarray) -> tuple[np.ndarray, int]:
+    """The kernels' uint8 state, (rows + 2, cols + 2): FREE / BLOCKED cells of ``occ`` inside a
+    border of BLOCKED padding; and its width (cols + 2)."""
+    rows, cols = occ.shape
+    width = cols + 2
+    state = np.full((rows + 2, width), _k.BLOCKED, dtype=np.uint8)
+    # bool -> uint8 is 0/1, times BLOCKED gives FREE/BLOCKED.
+    np.multiply(occ, _k.BLOCKED, out=state[1:-1, 1:-1], dtype=np.uint8, casting="unsafe")
+    return state, width
 
 
 def _prepare_cost(

@@ -36,11 +36,18 @@ import numpy as np
 
 from planning import _dstar_kernels as _dk
 from planning._astar_kernels import BLOCKED, HEURISTIC_OCTILE, _heuristic
-from planning.astar import Cell, SearchResult, _check_cell, _check_grid, _prepare_cost
+from planning.astar import (
+    _NO_COST,
+    Cell,
+    SearchResult,
+    _check_cell,
+    _check_grid,
+    _padded_state,
+    _prepare_cost,
+)
 
 __all__ = ["DStarLite", "warmup"]
 
-_NO_COST = np.ones(1, np.float64)
 KeyOrder = Literal["deep", "paper"]
 _KEY_ORDERS: dict[str, int] = {"deep": _dk.KEYS_DEEP, "paper": _dk.KEYS_PAPER}
 
@@ -81,10 +88,7 @@ class DStarLite:
         self._cost = cost_flat if cost_flat is not None else _NO_COST
         self._corner_cutting = bool(corner_cutting)
         self._shape: tuple[int, int] = (int(occ.shape[0]), int(occ.shape[1]))
-        rows, cols = self._shape
-        self._width = cols + 2
-        state = np.full((rows + 2, self._width), BLOCKED, dtype=np.uint8)
-        np.multiply(occ, BLOCKED, out=state[1:-1, 1:-1], dtype=np.uint8, casting="unsafe")
+        state, self._width = _padded_state(occ)
         self._state2d = state
         self._belief = occ.copy()  # = state[1:-1, 1:-1] == BLOCKED, kept for fast diffs
         self._state = state.reshape(-1)
@@ -221,17 +225,7 @@ class DStarLite:
         self._sync_km()
         s = self._flat(robot)
         self._size, expansions = _dk.compute_shortest_path(
-            self._state,
-            self._cost,
-            self._has_cost,
-            self._width,
-            self._g,
-            self._rhs,
-            self._hk1,
-            self._hk2,
-            self._hnode,
-            self._pos,
-            self._size,
+            *self._search_state(),
             s,
             self._goal_flat,
             self._km,
@@ -264,6 +258,22 @@ class DStarLite:
 
     # -- internals ----------------------------------------------------------------------------
 
+    def _search_state(self) -> tuple:
+        """The leading arguments of the search kernels: graph, costs, g / rhs, heap and its size."""
+        return (
+            self._state,
+            self._cost,
+            self._has_cost,
+            self._width,
+            self._g,
+            self._rhs,
+            self._hk1,
+            self._hk2,
+            self._hnode,
+            self._pos,
+            self._size,
+        )
+
     def _flat(self, cell: Cell) -> int:
         return (cell[0] + 1) * self._width + cell[1] + 1
 
@@ -285,17 +295,7 @@ class DStarLite:
         self._sync_km()
         s = -1 if self._robot is None else self._flat(self._robot)
         self._size, flipped = _dk.update_cells(
-            self._state,
-            self._cost,
-            self._has_cost,
-            self._width,
-            self._g,
-            self._rhs,
-            self._hk1,
-            self._hk2,
-            self._hnode,
-            self._pos,
-            self._size,
+            *self._search_state(),
             flat,
             blocked,
             self._mark,

@@ -191,10 +191,13 @@ def sensor_rays(radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @numba.njit(cache=True, nogil=True)
-def _sense_kernel(gt, belief, discovered, r0, c0, dr, dc, length, full):  # pragma: no cover
+def _sense_kernel(
+    gt, belief, discovered, r0, c0, dr, dc, length, full, cost, has_cost
+):  # pragma: no cover
     """Write seen ground truth into ``belief``; mark free->occupied flips in ``discovered``.
 
     Returns the number of cells that turned occupied. ``full`` False: only the 8 neighbours.
+    ``has_cost``: seen free cells also get ``cost`` 1 (they are known free now).
     """
     rows, cols = gt.shape
     flips = 0
@@ -213,6 +216,8 @@ def _sense_kernel(gt, belief, discovered, r0, c0, dr, dc, length, full):  # prag
                     flips += 1
             else:
                 belief[r, c] = False
+                if has_cost:
+                    cost[r, c] = 1.0
     if not full:
         return flips
     for i in range(dr.shape[0]):
@@ -228,7 +233,12 @@ def _sense_kernel(gt, belief, discovered, r0, c0, dr, dc, length, full):  # prag
                     flips += 1
                 break  # the obstacle is seen; what lies behind it is not
             belief[r, c] = False
+            if has_cost:
+                cost[r, c] = 1.0
     return flips
+
+
+_NO_COST = np.ones((1, 1), np.float64)  # placeholder cost grid when planning without costs
 
 
 def sense(
@@ -248,7 +258,10 @@ def sense(
     if discovered is None:
         discovered = np.zeros(gt.shape, dtype=bool)
     return int(
-        _sense_kernel(gt, belief, discovered, int(cell[0]), int(cell[1]), dr, dc, length, full)
+        _sense_kernel(
+            gt, belief, discovered, int(cell[0]), int(cell[1]), dr, dc, length, full, _NO_COST,
+            False,
+        )
     )
 
 
@@ -292,9 +305,15 @@ def simulate(
     start: Sequence[int],
     goal: Sequence[int],
     config: SimConfig = SimConfig(),
+    *,
+    cell_cost: np.ndarray | None = None,
 ) -> TrialResult:
     """Drive from ``start`` to ``goal`` (row, col) planning on ``belief`` (H, W) bool (True =
     obstacle; copied, not changed) while the world is ``gt`` (H, W) bool. See the module doc.
+
+    ``cell_cost`` (H, W) float >= 1 (copied, not changed): plan A* with these per-cell costs
+    (``astar(..., cell_cost=...)``, e.g. a probabilistic belief). Every cell sensed free gets
+    cost 1; replanning is triggered exactly as without costs (a believed obstacle on the path).
 
     ValueError if the grids differ in shape, start or goal lie outside the grid or on a
     ground-truth obstacle, or the goal is an obstacle on the belief (no plan could ever end there;
@@ -311,6 +330,14 @@ def simulate(
             raise ValueError(f"{name} {cell} is a ground-truth obstacle")
     if belief[goal]:
         raise ValueError(f"goal {goal} is an obstacle on the belief map")
+    has_cost = cell_cost is not None
+    if has_cost:
+        cost = np.array(cell_cost, dtype=np.float64, copy=True, order="C")
+        if cost.shape != gt.shape:
+            raise ValueError(f"cell_cost shape {cost.shape} != ground-truth shape {gt.shape}")
+    else:
+        cost = _NO_COST
+    plan_cost = cost if has_cost else None
     dr, dc, length = sensor_rays(float(config.sensor_range))
     budget = config.budget_for(gt.shape)
     discovered = np.zeros(gt.shape, dtype=bool)
@@ -328,8 +355,8 @@ def simulate(
 
     pos = start
     driven: list[Cell] = [pos]
-    _sense_kernel(gt, belief, discovered, pos[0], pos[1], dr, dc, length, True)
-    plan = astar(belief, pos, goal, corner_cutting=config.corner_cutting)
+    _sense_kernel(gt, belief, discovered, pos[0], pos[1], dr, dc, length, True, cost, has_cost)
+    plan = astar(belief, pos, goal, corner_cutting=config.corner_cutting, cell_cost=plan_cost)
     if plan is None:
         return finish(Outcome.NO_PATH, driven, 0, None)
     planned = len(plan) - 1
@@ -344,11 +371,15 @@ def simulate(
         flips = 0
         if moves:  # step 0 was sensed before the first plan
             full = moves % config.sense_every == 0
-            flips = _sense_kernel(gt, belief, discovered, pos[0], pos[1], dr, dc, length, full)
+            flips = _sense_kernel(
+                gt, belief, discovered, pos[0], pos[1], dr, dc, length, full, cost, has_cost
+            )
         # Only a free -> occupied flip can block the remaining path.
         if flips and _blocked(belief, pr[idx:], pc[idx:], config.corner_cutting):
             replans += 1
-            plan = astar(belief, pos, goal, corner_cutting=config.corner_cutting)
+            plan = astar(
+                belief, pos, goal, corner_cutting=config.corner_cutting, cell_cost=plan_cost
+            )
             if plan is None:
                 return finish(Outcome.NO_PATH, driven, replans, planned)
             pr = np.array([p[0] for p in plan], dtype=np.intp)

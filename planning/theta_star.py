@@ -27,8 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planning import _theta_kernels as _tk
-from planning._astar_kernels import BLOCKED
-from planning.astar import Cell, _check_cell, _check_grid
+from planning.astar import Cell, _check_cell, _check_grid, _padded_state
 
 __all__ = ["ThetaStarResult", "theta_star", "line_of_sight", "path_length", "warmup"]
 
@@ -48,14 +47,6 @@ class ThetaStarResult:
     expansions: int
 
 
-def _padded_state(occ: np.ndarray) -> tuple[np.ndarray, int]:
-    rows, cols = occ.shape
-    width = cols + 2
-    state = np.full((rows + 2, width), BLOCKED, dtype=np.uint8)
-    np.multiply(occ, BLOCKED, out=state[1:-1, 1:-1], dtype=np.uint8, casting="unsafe")
-    return state.reshape(-1), width
-
-
 def theta_star(
     occupied: np.ndarray,
     start: Sequence[int],
@@ -73,7 +64,7 @@ def theta_star(
         return ThetaStarResult(waypoints=[s], length=0.0, expansions=0)
     state, width = _padded_state(occ)
     _, expansions, flat = _tk.search(
-        state,
+        state.reshape(-1),
         width,
         (s[0] + 1) * width + s[1] + 1,
         (t[0] + 1) * width + t[1] + 1,
@@ -112,10 +103,10 @@ def line_of_sight(
     # Only the bounding box of the segment matters: pad just that window.
     r0, r1 = min(a[0], b[0]), max(a[0], b[0])
     c0, c1 = min(a[1], b[1]), max(a[1], b[1])
-    state, width = _padded_state(np.ascontiguousarray(occ[r0 : r1 + 1, c0 : c1 + 1]))
+    state, width = _padded_state(occ[r0 : r1 + 1, c0 : c1 + 1])
     fa = (a[0] - r0 + 1) * width + a[1] - c0 + 1
     fb = (b[0] - r0 + 1) * width + b[1] - c0 + 1
-    return bool(_tk.line_of_sight(state, width, fa, fb, bool(corner_cutting)))
+    return bool(_tk.line_of_sight(state.reshape(-1), width, fa, fb, bool(corner_cutting)))
 
 
 def warmup() -> None:

@@ -26,6 +26,9 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "service.cli_commands",  # serve, client
     "perception.synth.cli",  # synth
     "perception.inpainting.cli",  # train, eval-inpaint, inpaint
+    "perception.segmentation.cli",  # train-seg
+    "perception.stereo.cli",  # eval-stereo
+    "planning.cli_reproduce",  # reproduce
 )
 
 

@@ -11,7 +11,7 @@ from perception.io.calib import (
     read_calib,
     write_calib,
 )
-from perception.io.image import image_size, read_image, write_image
+from perception.io.image import image_size, read_disparity_png, read_image, write_image
 from perception.io.poses import (
     cam_poses_from_velo,
     read_poses,
@@ -50,7 +50,7 @@ from perception.io.voxels import (
 
 __all__ = [
     "CALIB_KEYS", "Calib", "format_calib_text", "parse_calib_text", "read_calib", "write_calib",
-    "image_size", "read_image", "write_image",
+    "image_size", "read_disparity_png", "read_image", "write_image",
     "cam_poses_from_velo", "read_poses", "read_times", "velo_poses", "write_poses", "write_times",
     "join_label", "read_labels", "read_scan", "scan_point_count", "split_label", "write_labels",
     "write_scan",

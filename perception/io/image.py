@@ -10,7 +10,7 @@ import numpy as np
 from perception.atomic import atomic_write_bytes
 from perception.io._util import short_name
 
-__all__ = ["read_image", "write_image", "image_size"]
+__all__ = ["read_image", "write_image", "image_size", "read_disparity_png"]
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -47,3 +47,15 @@ def image_size(path: str | Path) -> tuple[int, int]:
     if img is None:
         raise ValueError(f"{short_name(p)}: not a readable image")
     return int(img.shape[1]), int(img.shape[0])
+
+
+def read_disparity_png(path: str | Path) -> np.ndarray:
+    """A KITTI-stereo disparity PNG (uint16 = round(d * 256), 0 = none) -> (H, W) float32 px,
+    0 where there is no ground truth."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no such file")
+    raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+        raise ValueError(f"{short_name(p)}: expected a single-channel 16-bit disparity PNG")
+    return raw.astype(np.float32) / 256.0

@@ -1,25 +1,38 @@
-"""Minimal DeepLabv3+ training loop: RGB images + per-pixel raw SemanticKITTI class images.
+"""DeepLabv3+ MobileNetV2 training loop: RGB images + per-pixel raw SemanticKITTI class images.
 
     .venv/bin/python -m perception.segmentation.train --images DIR --labels DIR --out DIR \
         [--iters 30000] [--batch-size 8] [--crop 256 512] [--seed 0]
 
-Pairs are matched by file stem (``image_2/000123.png`` with ``semantic_2/000123.png``, as the
-synthetic writer lays them out); labels are 8- or 16-bit PNGs of raw ids, mapped to train ids
-with ``perception.labels.raw_to_train`` (train id 0 = unknown is ignored by the loss). The
-model predicts the 20 train ids directly. Optimiser and schedule follow the public
-Cityscapes recipe (SGD, momentum 0.9, weight decay 1e-4, poly learning rate, power 0.9).
+(``imagine train-seg``, ``perception/segmentation/cli.py``, trains on sequences of a data set
+root with the same loop.) Pairs are matched by file stem (``image_2/000123.png`` with
+``semantic_2/000123.png``, as the synthetic writer lays them out); labels are 8- or 16-bit PNGs
+of raw ids, mapped to train ids with ``perception.labels.raw_to_train``. The model predicts the
+20 train ids directly. With ``ignore_none`` (the default here) train id 0 is ignored by the
+loss; without it 0 is learnt as a class of its own ("sky / nothing to map"), so that a
+segmenter can tell the stereo pipeline which pixels to drop. Optimiser and schedule follow the
+public Cityscapes recipe (SGD, momentum 0.9, weight decay 1e-4, poly learning rate, power 0.9);
+``optimizer="adamw"`` swaps in AdamW for short from-scratch runs (same poly schedule).
 
-The checkpoint ``OUT/latest.pth`` is written atomically every ``--save-every`` iterations in
-the same layout as the public checkpoints (``model_state``, ``optimizer_state``,
-``scheduler_state``, ``cur_itrs``, ``best_score``), so ``load_deeplabv3plus(path,
-num_classes=20)`` reads it; rerunning the command resumes from it.
+``scale`` < 1 resizes every image (area filter) and label (nearest) once at load time, so the
+model learns at, and must then be run at, that resolution (``Segmenter(input_scale=...)``).
+
+The checkpoint ``OUT/latest.pth`` is written atomically every ``save_every`` iterations in the
+same layout as the public checkpoints (``model_state``, ``optimizer_state``,
+``scheduler_state``, ``cur_itrs``, ``best_score``) plus ``train_config`` (the settings that
+must not change on resume), so ``load_deeplabv3plus(path, num_classes=20)`` reads it; rerunning
+the command resumes from it. ``OUT/log.csv`` gets one row per ``log_every`` iterations
+(iteration, loss, learning rate, elapsed seconds).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -37,19 +50,28 @@ from perception.segmentation.deeplab import (
     build_deeplabv3plus,
 )
 
-__all__ = ["TrainConfig", "find_pairs", "train", "main"]
+__all__ = ["TrainConfig", "find_pairs", "load_pairs", "read_pair", "train", "main", "LOG_FIELDS"]
 
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 _POLY_POWER = 0.9
+LOG_FIELDS: tuple[str, ...] = ("iter", "loss", "lr", "seconds")
+# Settings a resumed run must share with the run that wrote the checkpoint.
+_RESUME_KEYS: tuple[str, ...] = ("batch_size", "crop", "lr", "weight_decay", "output_stride",
+                                 "num_classes", "seed", "scale", "ignore_none", "jitter",
+                                 "optimizer")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training settings; crop is (height, width) in pixels."""
+    """Training settings; crop is (height, width) in pixels of the (scaled) images.
 
-    images: Path
-    labels: Path
+    ``images``/``labels`` are the folders ``main`` pairs by stem; ``train(cfg, pairs)`` takes
+    the pairs directly instead (then they may be None).
+    """
+
     out: Path
+    images: Path | None = None
+    labels: Path | None = None
     iters: int = 30000
     batch_size: int = 8
     crop: tuple[int, int] = (256, 512)
@@ -61,12 +83,38 @@ class TrainConfig:
     save_every: int = 500
     device: str = "cpu"
     progress: bool = True
+    scale: float = 1.0
+    """Images and labels are resized by this factor before cropping (0.5 = half resolution)."""
+    ignore_none: bool = True
+    """Train id 0 is ignored by the loss; False learns it as a class (sky / nothing)."""
+    jitter: float = 0.0
+    """Photometric augmentation: per crop, gain in 1 +- jitter and offset in +- 100 * jitter
+    grey levels (0 = off)."""
+    threads: int | None = None
+    """torch CPU threads (None: torch's default)."""
+    optimizer: Literal["sgd", "adamw"] = "sgd"
+    """``sgd`` (momentum 0.9, the public recipe) or ``adamw`` (converges faster from scratch in
+    a short CPU budget; use lr ~1e-3)."""
+    log_every: int = 10
 
     def __post_init__(self) -> None:
-        if self.iters < 1 or self.batch_size < 1 or self.save_every < 1:
-            raise ValueError("iters, batch_size and save_every must be >= 1")
+        if self.iters < 1 or self.batch_size < 1 or self.save_every < 1 or self.log_every < 1:
+            raise ValueError("iters, batch_size, save_every and log_every must be >= 1")
         if min(self.crop) < 32:
             raise ValueError(f"crop must be at least 32 x 32, got {self.crop}")
+        if not 0 < self.scale <= 1:
+            raise ValueError(f"scale must be in (0, 1], got {self.scale}")
+        if not 0 <= self.jitter < 1:
+            raise ValueError(f"jitter must be in [0, 1), got {self.jitter}")
+        if self.optimizer not in ("sgd", "adamw"):
+            raise ValueError(f"optimizer must be sgd or adamw, got {self.optimizer!r}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+
+    def resume_state(self) -> dict:
+        """The settings stored in the checkpoint and checked on resume (JSON-like values)."""
+        return {k: (list(v) if isinstance(v, tuple) else v)
+                for k in _RESUME_KEYS for v in [getattr(self, k)]}
 
 
 def find_pairs(images: Path, labels: Path) -> list[tuple[Path, Path]]:
@@ -83,7 +131,10 @@ def find_pairs(images: Path, labels: Path) -> list[tuple[Path, Path]]:
     return pairs
 
 
-def _read_pair(img_path: Path, lbl_path: Path) -> tuple[np.ndarray, np.ndarray]:
+def read_pair(img_path: Path, lbl_path: Path, scale: float = 1.0
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """-> (RGB (h, w, 3) uint8, train ids (h, w) int64), resized by ``scale`` (area filter for
+    the image, nearest for the labels)."""
     bgr = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
     raw = cv2.imread(str(lbl_path), cv2.IMREAD_UNCHANGED)
     if bgr is None:
@@ -92,7 +143,19 @@ def _read_pair(img_path: Path, lbl_path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"{lbl_path}: expected a single-channel label PNG")
     if raw.shape != bgr.shape[:2]:
         raise ValueError(f"{lbl_path}: size {raw.shape} differs from its image {bgr.shape[:2]}")
-    return bgr[:, :, ::-1], raw_to_train(raw).astype(np.int64)
+    train = raw_to_train(raw)
+    if scale != 1.0:
+        size = (max(1, round(bgr.shape[1] * scale)), max(1, round(bgr.shape[0] * scale)))
+        bgr = cv2.resize(bgr, size, interpolation=cv2.INTER_AREA)
+        train = cv2.resize(train, size, interpolation=cv2.INTER_NEAREST)
+    return np.ascontiguousarray(bgr[:, :, ::-1]), train.astype(np.int64)
+
+
+def load_pairs(pairs: Sequence[tuple[Path, Path]], scale: float = 1.0, progress: bool = False
+               ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Read every pair into memory (see ``read_pair``)."""
+    return [read_pair(i, lbl, scale) for i, lbl in tqdm(pairs, desc="load images",
+                                                         disable=not progress, leave=False)]
 
 
 def _sample(pairs: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator,
@@ -103,7 +166,7 @@ def _sample(pairs: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator
     for _ in range(cfg.batch_size):
         rgb, lbl = pairs[int(rng.integers(len(pairs)))]
         ph, pw = max(0, ch - rgb.shape[0]), max(0, cw - rgb.shape[1])
-        if ph or pw:  # pad with ignored pixels
+        if ph or pw:  # pad with label 0 (ignored unless 0 is learnt; then it is "nothing")
             rgb = np.pad(rgb, ((0, ph), (0, pw), (0, 0)))
             lbl = np.pad(lbl, ((0, ph), (0, pw)))
         r = int(rng.integers(rgb.shape[0] - ch + 1))
@@ -111,6 +174,10 @@ def _sample(pairs: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator
         rgb, lbl = rgb[r:r + ch, c:c + cw], lbl[r:r + ch, c:c + cw]
         if rng.random() < 0.5:
             rgb, lbl = rgb[:, ::-1], lbl[:, ::-1]
+        if cfg.jitter > 0:
+            gain = 1.0 + rng.uniform(-cfg.jitter, cfg.jitter)
+            offset = rng.uniform(-100 * cfg.jitter, 100 * cfg.jitter)
+            rgb = np.clip(rgb.astype(np.float32) * gain + offset, 0, 255).astype(np.uint8)
         xs.append(np.ascontiguousarray(rgb))
         ys.append(np.ascontiguousarray(lbl))
     x = torch.from_numpy(np.stack(xs)).permute(0, 3, 1, 2).float().div_(255.0)
@@ -119,47 +186,98 @@ def _sample(pairs: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator
     return x, torch.from_numpy(np.stack(ys))
 
 
-def train(cfg: TrainConfig) -> Path:
-    """Train (or resume) until ``cfg.iters``; returns the checkpoint path."""
-    data = [_read_pair(i, lbl) for i, lbl in find_pairs(cfg.images, cfg.labels)]
+def _check_resume(saved: dict | None, cfg: TrainConfig, ckpt: Path) -> None:
+    if saved is None:  # a checkpoint from before the settings were stored
+        return
+    for k, want in cfg.resume_state().items():
+        if k in saved and saved[k] != want:
+            raise ValueError(f"{ckpt}: was trained with {k}={saved[k]!r}, this run asks for "
+                             f"{want!r} (use another --out, or the same settings)")
+
+
+def _log_rows(path: Path, start: int) -> list[dict[str, str]]:
+    """Rows of an existing log up to iteration ``start`` (later ones were never checkpointed)."""
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return [r for r in csv.DictReader(f) if r.get("iter", "").isdigit()
+                and int(r["iter"]) <= start]
+
+
+def train(cfg: TrainConfig, pairs: Sequence[tuple[Path, Path]] | None = None) -> Path:
+    """Train (or resume) until ``cfg.iters``; returns the checkpoint path.
+
+    ``pairs`` (image, label) paths; default ``find_pairs(cfg.images, cfg.labels)``.
+    """
+    if pairs is None:
+        if cfg.images is None or cfg.labels is None:
+            raise ValueError("train: give image and label folders or a list of pairs")
+        pairs = find_pairs(cfg.images, cfg.labels)
+    if not pairs:
+        raise ValueError("train: no training pairs")
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    data = load_pairs(pairs, cfg.scale, cfg.progress)
     cfg.out.mkdir(parents=True, exist_ok=True)
     ckpt = cfg.out / "latest.pth"
+    log_path = cfg.out / "log.csv"
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
     model = build_deeplabv3plus("mobilenet", cfg.num_classes, cfg.output_stride).to(device)
-    opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9,
-                          weight_decay=cfg.weight_decay)
-    start = 0
+    opt: torch.optim.Optimizer
+    if cfg.optimizer == "adamw":
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    else:
+        opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9,
+                              weight_decay=cfg.weight_decay)
+    start, elapsed0 = 0, 0.0
     if ckpt.is_file():
         state = load_checkpoint(ckpt, map_location=device, safe_globals=CHECKPOINT_SAFE_GLOBALS)
+        _check_resume(state.get("train_config"), cfg, ckpt)
         model.load_state_dict(state["model_state"])
         opt.load_state_dict(state["optimizer_state"])
         start = int(state["cur_itrs"])
-    loss_fn = nn.CrossEntropyLoss(ignore_index=0)
+        elapsed0 = float(state.get("train_seconds", 0.0))
+    rows = _log_rows(log_path, start)
+    with atomic_path(log_path) as tmp, open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        w.writeheader()
+        w.writerows({k: r.get(k, "") for k in LOG_FIELDS} for r in rows)
+    loss_fn = nn.CrossEntropyLoss(ignore_index=0 if cfg.ignore_none else -100)
     model.train()
     loss_value = float("nan")
+    t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.iters), initial=start, total=cfg.iters, desc="train seg",
                disable=not cfg.progress)
-    for it in bar:
-        # One random stream per iteration: a resumed run samples what a fresh one would have.
-        x, y = _sample(data, np.random.default_rng([cfg.seed, it]), cfg)
-        # Poly schedule in closed form, so a resumed run with more iterations stretches it.
-        for group in opt.param_groups:
-            group["lr"] = cfg.lr * (1.0 - it / cfg.iters) ** _POLY_POWER
-        loss = loss_fn(model(x.to(device)), y.to(device))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        loss_value = float(loss.detach())
-        bar.set_postfix(loss=f"{loss_value:.3f}")
-        done = it + 1
-        if done % cfg.save_every == 0 or done == cfg.iters:
-            with atomic_path(ckpt) as tmp:
-                torch.save({"cur_itrs": done, "model_state": model.state_dict(),
-                            "optimizer_state": opt.state_dict(),
-                            "scheduler_state": {"last_epoch": done, "total_iters": cfg.iters,
-                                                "power": _POLY_POWER, "base_lr": cfg.lr},
-                            "best_score": 0.0, "train_loss": loss_value}, tmp)
+    with open(log_path, "a", newline="") as log:
+        writer = csv.writer(log)
+        for it in bar:
+            # One random stream per iteration: a resumed run samples what a fresh one would.
+            x, y = _sample(data, np.random.default_rng([cfg.seed, it]), cfg)
+            # Poly schedule in closed form, so a resumed run with more iterations stretches it.
+            lr = cfg.lr * (1.0 - it / cfg.iters) ** _POLY_POWER
+            for group in opt.param_groups:
+                group["lr"] = lr
+            loss = loss_fn(model(x.to(device)), y.to(device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            loss_value = float(loss.detach())
+            bar.set_postfix(loss=f"{loss_value:.3f}")
+            done = it + 1
+            seconds = elapsed0 + time.perf_counter() - t0
+            if done % cfg.log_every == 0 or done == cfg.iters:
+                writer.writerow([done, f"{loss_value:.5f}", f"{lr:.6g}", f"{seconds:.1f}"])
+                log.flush()
+            if done % cfg.save_every == 0 or done == cfg.iters:
+                with atomic_path(ckpt) as tmp:
+                    torch.save({"cur_itrs": done, "model_state": model.state_dict(),
+                                "optimizer_state": opt.state_dict(),
+                                "scheduler_state": {"last_epoch": done, "total_iters": cfg.iters,
+                                                    "power": _POLY_POWER, "base_lr": cfg.lr},
+                                "best_score": 0.0, "train_loss": loss_value,
+                                "train_seconds": seconds, "train_config": cfg.resume_state()},
+                               tmp)
     return ckpt
 
 

@@ -168,13 +168,15 @@ class _BlockFiller:
             sel &= _window(win, r0, c0, hh, ww)
         self.layers.ground[r0:r0 + hh, c0:c0 + ww][sel] = cls
 
-    def _tree_at(self, xy: np.ndarray, scale: float = 1.0) -> bool:
+    def _tree_at(self, xy: np.ndarray, scale: float = 1.0,
+                 crown_base_m: tuple[float, float] | None = None) -> bool:  # fmt: skip
         cfg, rng = self.cfg, self.rng
         crown = _u(rng, cfg.crown_radius_m) * scale
         if not self.scene.disc_free(xy, max(0.6 * crown, 0.8)):
             return False
         height = max(_u(rng, cfg.tree_height_m) * scale, 2.0 * crown + 1.5)
-        self.scene.tree(xy, height, crown, self.h, conifer=rng.random() < cfg.conifer_prob)
+        self.scene.tree(xy, height, crown, self.h, conifer=rng.random() < cfg.conifer_prob,
+                        crown_base_m=crown_base_m or cfg.crown_base_m)  # fmt: skip
         return True
 
     def _scatter(self, mask_sel: tuple[np.ndarray, np.ndarray], density: float, fn) -> None:
@@ -196,20 +198,32 @@ class _BlockFiller:
     def wood(self, sel: tuple[np.ndarray, np.ndarray], density: float = 3.0) -> None:
         rng = self.rng
         self.layers.ground[sel] = TERRAIN
-        self._scatter(sel, density, lambda xy: self._tree_at(xy, rng.uniform(0.8, 1.3)))
-        self._scatter(sel, self.cfg.undergrowth_density, lambda xy: self._bush(xy, 1.6))
+        cb = self.cfg.wood_crown_base_m
+        self._scatter(sel, density, lambda xy: self._tree_at(xy, rng.uniform(0.8, 1.3), cb))
+        # Thickets: woods are mostly undergrowth and low branches below the BEV ceiling.
+        self._scatter(sel, self.cfg.undergrowth_density,
+                      lambda xy: self._bush(xy, rng.uniform(1.3, 2.2)))  # fmt: skip
 
     def park(self, sel: tuple[np.ndarray, np.ndarray]) -> None:
         self.layers.ground[sel] = TERRAIN
         self._scatter(sel, 0.4, lambda xy: self._tree_at(xy, self.rng.uniform(0.9, 1.4)))
         self._scatter(sel, 0.2, lambda xy: self._bush(xy, 1.0))
+        self._edge_belt(sel)
+
+    def _edge_belt(self, sel: tuple[np.ndarray, np.ndarray], depth_m: float = 4.0) -> None:
+        """Shrubbery along the street edge of open land (parks, fields): a belt ``depth_m``
+        deep, ``cfg.park_edge_shrub_density`` bushes per 100 m^2."""
+        edge = self.block_depth[sel] < depth_m
+        self._scatter((sel[0][edge], sel[1][edge]), self.cfg.park_edge_shrub_density,
+                      lambda xy: self._bush(xy, 1.3))  # fmt: skip
 
     def _bush(self, xy: np.ndarray, scale: float = 1.0) -> bool:
         rng = self.rng
-        r = rng.uniform(0.5, 1.4) * scale
-        if not self.scene.disc_free(xy, r):
+        r = _u(rng, self.cfg.bush_radius_m) * scale
+        # Bushes may overlap each other (shrub beds and thickets merge), not solid objects.
+        if not self.scene.disc_free(xy, 0.6 * r):
             return False
-        self.scene.bush(xy, r, rng.uniform(0.7, 1.8) * scale, self.h)
+        self.scene.bush(xy, r, _u(rng, self.cfg.bush_height_m) * scale, self.h)
         return True
 
     def lot(self, sel, parcel: Parcel | None) -> None:
@@ -345,7 +359,8 @@ class _BlockFiller:
                 else:
                     self.layers.ground[sel] = TERRAIN
                     self._scatter(sel, 0.3, lambda xy: self._tree_at(xy))
-                    self._scatter(sel, 0.3, lambda xy: self._bush(xy))
+                    self._scatter(sel, self.cfg.field_shrub_density, lambda xy: self._bush(xy))
+                    self._edge_belt(sel)
 
     def back_buildings(self, sel, sl, sub: np.ndarray) -> None:
         """Deep land downtown: large buildings around paved courtyards."""
@@ -476,8 +491,8 @@ class _BlockFiller:
         side_fence = rng.random() < cfg.side_fence_prob
         fence_h = rng.uniform(1.0, 1.8)
         fence_col = np.array([0.55, 0.45, 0.35]) * rng.uniform(0.6, 1.4)
-        hedge_h = rng.uniform(0.9, 2.2)
-        hedge_t = rng.uniform(0.6, 1.2)
+        hedge_h = _u(rng, cfg.hedge_height_m)
+        hedge_t = _u(rng, cfg.hedge_thickness_m)
         for poly in polys:
             if _area(poly) < 0:
                 poly = poly[::-1]
@@ -569,7 +584,8 @@ def street_furniture(net: RoadNetwork, layers: GroundLayers, scene: Scene, cfg,
 
                 def plant(p, d, crown=crown, height=height):
                     if fr.lookup(g, p[0], p[1]) in (TERRAIN, SIDEWALK) and scene.disc_free(p, 0.6):
-                        scene.tree(p, height * rng.uniform(0.85, 1.15), crown * rng.uniform(0.85, 1.15), h)
+                        scene.tree(p, height * rng.uniform(0.85, 1.15), crown * rng.uniform(0.85, 1.15), h,
+                                   crown_base_m=cfg.street_crown_base_m)  # fmt: skip
 
                 _along(line, plant, rng, lambda spacing=spacing: spacing * rng.uniform(0.9, 1.1))
             # Lamp posts at the curb, every so often.

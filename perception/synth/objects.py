@@ -162,11 +162,14 @@ class Scene:
         self.frame.draw_polyline(self.occupied, np.stack([a, b]), 1, max(thickness, 0.2))
 
     def tree(self, xy: np.ndarray, height: float, crown_r: float, base_z: float,
-             conifer: bool = False) -> None:  # fmt: skip
+             conifer: bool = False,
+             crown_base_m: tuple[float, float] = (1.2, 4.0)) -> None:  # fmt: skip
+        """A trunk and an ellipsoid crown whose lowest point lies ``crown_base_m`` (range,
+        metres above ``base_z``) up; conifers start lower (0.3-1.5 m)."""
         rng = self.rng
         trunk_r = float(np.clip(0.06 * crown_r + rng.uniform(0.05, 0.12), 0.08, 0.45))
         # Many crowns hang low enough to show below the BEV ceiling; some only their trunk.
-        crown_base = rng.uniform(1.2, 4.0) if not conifer else rng.uniform(0.3, 1.5)
+        crown_base = rng.uniform(*crown_base_m) if not conifer else rng.uniform(0.3, 1.5)
         crown_base = min(crown_base, 0.5 * height)
         crown_h = height - crown_base
         inst = self._instance()

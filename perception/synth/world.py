@@ -73,7 +73,7 @@ class WorldConfig:
     culdesac_prob: float = 0.25
     lane_width_m: tuple[float, float] = (2.9, 3.4)
     four_lane_prob: float = 0.05
-    parking_prob: float = 0.15
+    parking_prob: float = 0.25
     parking_width_m: float = 2.3
     sidewalk_prob: float = 0.7
     sidewalk_width_m: tuple[float, float] = (1.4, 2.2)
@@ -84,14 +84,14 @@ class WorldConfig:
     margin_m: float = 45.0
     # Parcels and buildings
     parcel_width_m: tuple[float, float] = (16.0, 28.0)
-    setback_m: tuple[float, float] = (4.0, 10.0)
+    setback_m: tuple[float, float] = (2.5, 7.0)
     building_depth_m: tuple[float, float] = (8.0, 14.0)
     building_width_frac: tuple[float, float] = (0.45, 0.7)
     building_height_m: tuple[float, float] = (4.5, 9.0)
     building_prob: float = 0.8
     attached_prob: float = 0.0
     park_prob: float = 0.1
-    wood_prob: float = 0.18
+    wood_prob: float = 0.22
     lot_prob: float = 0.03
     paved_yard_prob: float = 0.1
     parcel_depth_m: float = 45.0  # deeper land is back land
@@ -99,18 +99,29 @@ class WorldConfig:
     backland_building_prob: float = 0.0
     passage_prob: float = 0.08  # per street: a footpath / alley into the block
     # Vegetation
-    yard_tree_density: float = 1.2  # trees per 100 m^2 of open yard
-    bush_density: float = 2.0  # bushes per 100 m^2 of open yard
+    yard_tree_density: float = 1.5  # trees per 100 m^2 of open yard
+    bush_density: float = 5.0  # bushes per 100 m^2 of open yard
     street_tree_prob: float = 0.7  # share of street sides with a row of trees
     street_tree_spacing_m: tuple[float, float] = (8.0, 14.0)
     tree_height_m: tuple[float, float] = (5.0, 14.0)
     crown_radius_m: tuple[float, float] = (2.0, 4.5)
     conifer_prob: float = 0.2
-    undergrowth_density: float = 3.0  # bushes per 100 m^2 in woods
-    front_shrub_density: float = 4.0  # bushes per 100 m^2 of front garden
-    side_hedge_share: float = 0.5  # side / back lot lines that are hedges, not fences
-    hedge_prob: float = 0.6  # front line of a parcel is a hedge
-    front_fence_prob: float = 0.25  # ... or a fence / low wall
+    # Lowest point of deciduous crowns above the ground: yard, park and wood trees hang low
+    # (real BEVs show them as vegetation below the 2.73 m ceiling); street trees keep clearance.
+    crown_base_m: tuple[float, float] = (1.0, 2.2)
+    street_crown_base_m: tuple[float, float] = (2.2, 3.5)
+    wood_crown_base_m: tuple[float, float] = (0.5, 1.8)
+    bush_radius_m: tuple[float, float] = (0.6, 1.6)
+    bush_height_m: tuple[float, float] = (0.9, 2.4)
+    hedge_height_m: tuple[float, float] = (1.2, 2.8)  # many hedges hide what lies behind
+    hedge_thickness_m: tuple[float, float] = (0.7, 1.5)
+    park_edge_shrub_density: float = 8.0  # bushes / 100 m^2 along parks' and fields' street edge
+    field_shrub_density: float = 1.5  # bushes per 100 m^2 of open back land (fields)
+    undergrowth_density: float = 8.0  # bushes per 100 m^2 in woods
+    front_shrub_density: float = 12.0  # bushes per 100 m^2 of front garden
+    side_hedge_share: float = 0.6  # side / back lot lines that are hedges, not fences
+    hedge_prob: float = 0.7  # front line of a parcel is a hedge
+    front_fence_prob: float = 0.2  # ... or a fence / low wall
     side_fence_prob: float = 0.6  # side and back lot lines
     # Street furniture and objects
     parked_car_rate: float = 0.5  # occupied share of parking-strip length
@@ -157,7 +168,9 @@ PRESETS: dict[str, WorldConfig] = {
         parcel_depth_m=40.0, backland_wood_prob=0.05, backland_building_prob=0.8,
         passage_prob=0.25,
         driveway_car_prob=0.2, truck_share=0.08, bicycle_rate=0.02, person_rate=0.02,
-        pole_spacing_m=(18.0, 30.0), sign_prob=0.9,
+        pole_spacing_m=(18.0, 30.0), sign_prob=0.9, crown_base_m=(2.0, 4.0),
+        bush_radius_m=(0.5, 1.4), bush_height_m=(0.7, 1.8), hedge_height_m=(0.9, 2.0),
+        hedge_thickness_m=(0.6, 1.2), park_edge_shrub_density=2.0, field_shrub_density=0.3,
     ),  # fmt: skip
     # Between the two: row houses and small apartment blocks with front gardens, fences and
     # street trees, a regular but not rigid grid.
@@ -176,7 +189,8 @@ PRESETS: dict[str, WorldConfig] = {
         parcel_depth_m=38.0, backland_wood_prob=0.3, backland_building_prob=0.2,
         passage_prob=0.12,
         driveway_car_prob=0.4, truck_share=0.05, bicycle_rate=0.015, person_rate=0.01,
-        pole_spacing_m=(20.0, 35.0), sign_prob=0.7,
+        pole_spacing_m=(20.0, 35.0), sign_prob=0.7, hedge_height_m=(1.0, 2.4),
+        park_edge_shrub_density=5.0, field_shrub_density=0.8,
     ),  # fmt: skip
 }
 

@@ -1,0 +1,93 @@
+"""``imagine eval-stereo``: disparity, segmentation and BEV scores of the stereo path.
+
+    imagine eval-stereo --data data/synth [--sequences 10] [--psmnet CKPT] [--max-frames N] \
+        [--out DIR]
+
+Prints a Markdown table; with ``--out`` writes DIR/results.json and DIR/results.md
+(``perception/stereo/evaluate.py`` defines every number).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "eval-stereo",
+        help="score SGBM/PSMNet disparity, the segmenter and stereo-built BEV maps",
+        description="On synthetic sequences with ground-truth disparity/ and semantic_2/: "
+        "disparity EPE and D1-all (SGBM, and PSMNet with --psmnet), segmentation mIoU of the "
+        "segmenter, and BEV mIoU of stereo-built maps against the lidar-built map and the "
+        "ground truths (voxel target, world truth), on each map's cells and on common cells.",
+    )
+    p.add_argument("--data", required=True, type=Path, help="data set root (sequences/XX/...)")
+    p.add_argument("--sequences", default="10",
+                   help="sequences to evaluate, e.g. 10 or 08-09 (default 10, the test sequence)")
+    p.add_argument("--psmnet", type=Path, default=None,
+                   help="PSMNet checkpoint to score beside SGBM (default: SGBM only)")
+    p.add_argument("--psmnet-align-corners", choices=("true", "false"), default="true",
+                   help="upsampling convention of the PSMNet file: true for the 2018 releases, "
+                   "false for the 2021 one and models trained here (default true)")
+    p.add_argument("--segmenter", type=Path, default=None,
+                   help="DeepLabv3+ checkpoint (20-class or Cityscapes) instead of the shipped "
+                   "weights/segmenter.pt")
+    p.add_argument("--max-frames", type=_positive_int, default=None,
+                   help="at most this many frames per sequence, evenly spaced (default: all)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="write results.json and results.md here (default: print only)")
+    p.add_argument("--threads", type=_positive_int, default=None,
+                   help="CPU threads for OpenCV and torch (default: their own)")
+    p.add_argument("--device", default="cpu", help="torch device for the networks")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=run_eval_stereo)
+
+
+def run_eval_stereo(args: argparse.Namespace) -> int:
+    import cv2
+    import torch
+
+    from perception.atomic import atomic_write_json, atomic_write_text
+    from perception.dataset import parse_sequences
+    from perception.segmentation.segmenter import Segmenter
+    from perception.stereo.evaluate import evaluate_stereo, format_markdown
+    from perception.stereo.psmnet import load_psmnet
+    from perception.stereo.sgbm import SgbmConfig
+    from service.cli import CliError
+
+    if not args.data.is_dir():
+        raise CliError(f"--data {args.data}: no such directory")
+    if args.threads:
+        cv2.setNumThreads(args.threads)
+        torch.set_num_threads(args.threads)
+    sequences = parse_sequences(args.sequences)
+    seg = (Segmenter.load(args.segmenter, device=args.device) if args.segmenter
+           else Segmenter.default(args.device))
+    psm = (load_psmnet(args.psmnet, align_corners=args.psmnet_align_corners == "true",
+                       device=args.device) if args.psmnet else None)
+    ev = evaluate_stereo(args.data, sequences, seg, sgbm=SgbmConfig(), psmnet=psm,
+                         max_frames=args.max_frames, progress=not args.no_progress)
+    result = ev.to_dict()
+    result["sequences"] = sequences
+    result["segmenter"] = repr(seg)
+    result["sgbm_config"] = {k: getattr(SgbmConfig(), k) for k in SgbmConfig.__dataclass_fields__}
+    command = "imagine " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    md = format_markdown(result, command)
+    print(md)
+    if args.out:
+        atomic_write_json(args.out / "results.json", result)
+        atomic_write_text(args.out / "results.md", md)
+        print(f"eval-stereo: wrote {args.out / 'results.json'} and results.md")
+    return 0

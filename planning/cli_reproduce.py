@@ -1,0 +1,141 @@
+"""``imagine reproduce``: the method's whole evaluation on the held-out sequence, written as the
+``## Reproduction`` section of a results file. See ``planning.results.run`` for what it does
+and the output layout."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from perception.inpainting.infer import DEFAULT_WEIGHTS
+from planning.probabilistic import DEFAULT_LAMBDAS
+from planning.simulate import SimConfig
+
+__all__ = ["register", "run_reproduce"]
+
+# Options whose default --quick changes (the dest names of ReproConfig fields).
+_QUICK_FIELDS = ("scenes", "trials", "train_scenes", "train_trials", "eval_pairs", "boot")
+
+
+def _lambdas(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("give at least one lambda")
+    return values
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "reproduce",
+        help="The method's evaluation end to end (inpainting scores, Table 1 over many scenes, "
+        "figures) written to a results Markdown section.",
+        description=(
+            "On the test sequence 10 of a BEV pair folder: score the inpainting (mIoU in the "
+            "mask, per-class IoU, obstacle accuracy) against nearest and majority fills; run "
+            "the replanning study (the method's Table 1) on many scenes for the input, "
+            "inpainted, nearest-fill, probabilistic and GT maps with bootstrap confidence "
+            "intervals; draw the method's Figures 4 and 5; and replace the '## Reproduction' "
+            "section of --docs. Resumable: finished scenes are read back from --out."
+        ),
+    )
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="BEV pair folder made by 'imagine dataset' (DIR/XX/NNNNNN.npz); "
+                   "sequence 10 is the test set, 00-09 are used to choose lambda.")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="Output folder: results.json, reproduction.md, img/, and the caches "
+                   "that make a rerun skip finished work.")
+    p.add_argument("--weights", default=str(DEFAULT_WEIGHTS), metavar="W",
+                   help="Inpainting weights (default weights/inpaint.pt).")
+    p.add_argument("--docs", default="docs/RESULTS.md", metavar="FILE",
+                   help="Markdown file whose '## Reproduction' section is replaced in place "
+                   "(figures go to FILE's folder/img/; default docs/RESULTS.md).")
+    p.add_argument("--no-docs", action="store_true",
+                   help="Write only into --out, leave --docs alone.")
+    p.add_argument("--sk-root", metavar="ROOT",
+                   help="SemanticKITTI root (sequences/XX/image_2, image_3), for the stereo study.")
+    p.add_argument("--quick", action="store_true",
+                   help="Reduced study for a smoke test: 3 scenes x 5 trials, 2 training scenes "
+                   "x 3 trials for lambda, 8 pairs scored, no stereo (explicit options win).")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="Worker processes for the simulations (default 1); results do not "
+                   "depend on it.")
+    p.add_argument("--seed", type=int, default=0, metavar="S",
+                   help="Seed of the trials and the bootstrap (default 0).")
+    p.add_argument("--scenes", type=int, default=None, metavar="N",
+                   help="Test frames in the planning study (default 30; --quick 3).")
+    p.add_argument("--trials", type=int, default=None, metavar="N",
+                   help="Trials per start mode and scene (default 50; --quick 5).")
+    p.add_argument("--train-scenes", type=int, default=None, metavar="N",
+                   help="Training frames for the lambda search (default 10; --quick 2).")
+    p.add_argument("--train-trials", type=int, default=None, metavar="N",
+                   help="Trials per start mode and training frame (default 20; --quick 3).")
+    p.add_argument("--eval-pairs", type=int, default=None, metavar="N",
+                   help="Test pairs scored for inpainting, evenly spread (default 0 = all; "
+                   "--quick 8).")
+    p.add_argument("--lambdas", type=_lambdas,
+                   default=DEFAULT_LAMBDAS, metavar="L1,L2,...",
+                   help="Lambdas searched for the probabilistic fill (default "
+                   + ",".join(f"{x:g}" for x in DEFAULT_LAMBDAS) + ").")
+    p.add_argument("--lambda", dest="lam", type=float, default=None, metavar="L",
+                   help="Fix lambda instead of searching it on the training scenes.")
+    p.add_argument("--p-block", type=float, default=0.9, metavar="P",
+                   help="Probabilistic fill: cells with obstacle probability >= P are blocked "
+                   "(default 0.9).")
+    p.add_argument("--plan-scale", type=int, default=1, choices=(1, 2), metavar="K",
+                   help="Plan on the map grid (1: 0.2 m, default) or pooled by 2 (0.4 m, the "
+                   "network's working grid); a coarse cell is occupied if any fine cell is.")
+    p.add_argument("--sensor-range", type=float, default=30.0, metavar="CELLS",
+                   help="Sensor radius in planning cells (default 30, the method's).")
+    p.add_argument("--sense-every", type=int, default=2, metavar="N",
+                   help="Full sense every N moves (default 2, the authors' code).")
+    p.add_argument("--sigma", type=float, default=10.0, metavar="CELLS",
+                   help="Fixed start: std of the Gaussian around the sensor cell (default 10).")
+    p.add_argument("--boot", type=int, default=None, metavar="B",
+                   help="Bootstrap resamples for the confidence intervals (default 2000; "
+                   "--quick 500).")
+    p.add_argument("--no-progress", action="store_true", help="No tqdm progress bars.")
+    p.set_defaults(func=run_reproduce)
+
+
+def run_reproduce(args: argparse.Namespace) -> int:
+    from planning.results.run import ReproConfig, reproduce, with_quick
+
+    explicit = {k for k in _QUICK_FIELDS if getattr(args, k) is not None}
+    given = {k: getattr(args, k) for k in explicit}
+    cfg = ReproConfig(
+        data=Path(args.data),
+        out=Path(args.out),
+        weights=Path(args.weights),
+        docs=None if args.no_docs else Path(args.docs),
+        sk_root=Path(args.sk_root) if args.sk_root else None,
+        jobs=args.jobs,
+        seed=args.seed,
+        lambdas=tuple(args.lambdas),
+        lam=args.lam,
+        p_block=args.p_block,
+        plan_factor=args.plan_scale,
+        sim=SimConfig(sensor_range=args.sensor_range, sense_every=args.sense_every),
+        sigma=args.sigma,
+        progress=not args.no_progress,
+        command="imagine " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["reproduce"]
+        else "imagine reproduce",
+        **given,
+    )
+    if args.quick:
+        cfg = with_quick(cfg, explicit)
+    doc = reproduce(cfg)
+    lid = doc["planning"]["lidar"]
+    for row in lid["targets"]:
+        state = {None: "n/a", True: "met", False: "missed"}[row["met"]]
+        print(f"{row['target']}: {state}")
+    where = "" if cfg.docs is None else f" and the '## Reproduction' section of {cfg.docs}"
+    print(f"wrote {cfg.out}/results.json, reproduction.md, img/{where} "
+          f"({doc['timing_s']['total']:.1f} s)", file=sys.stderr)
+    return 0

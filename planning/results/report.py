@@ -1,0 +1,371 @@
+"""The report of ``imagine reproduce``: its Markdown section, its figures, and the in-place
+update of that section in a shared results file."""
+
+from __future__ import annotations
+
+import fcntl
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from perception.atomic import atomic_write_text
+from perception.inpainting.evaluate import example_grid, results_markdown
+from perception.labels import OBSTACLE_TRAIN
+from perception.render import render_bev, write_png
+from planning.evaluate import MapSummary, Stat, draw_paths, markdown_table
+from planning.results.stats import fmt_ci
+from planning.results.study import BASELINE, COLUMNS, GT, OURS, PROBABILISTIC
+from planning.simulate import Outcome, TrialResult
+from planning.trials import StartMode, Trial, TrialSet
+
+__all__ = [
+    "HEADING",
+    "FIG4",
+    "FIG5",
+    "FIG4_COLUMNS",
+    "FIG5_COLUMNS",
+    "obstacle_rgb",
+    "figure4_rows",
+    "figure5_row",
+    "write_figure",
+    "section_markdown",
+    "replace_section",
+    "update_section",
+]
+
+HEADING = "## Reproduction"
+FIG4 = "reproduction_fig4.png"
+FIG5 = "reproduction_fig5.png"
+FIG4_COLUMNS = ("lidar input", "inpainted", "ground truth")
+FIG5_COLUMNS = (BASELINE, OURS, PROBABILISTIC, GT)
+_MODE_TITLE = {"fixed": "fixed start", "random": "random start", "both": "both start modes"}
+
+_OBST_RGB = (40, 40, 40)
+_FREE_RGB = (255, 255, 255)
+_UNKNOWN_RGB = (100, 100, 100)
+
+
+def obstacle_rgb(classes: np.ndarray) -> np.ndarray:
+    """Train ids (H, W) -> RGB (H, W, 3): obstacles dark, free white, unknown (0) grey."""
+    classes = np.asarray(classes)
+    img = np.empty((*classes.shape, 3), np.uint8)
+    img[:] = _UNKNOWN_RGB
+    img[classes > 0] = _FREE_RGB
+    img[OBSTACLE_TRAIN[classes.astype(np.intp)]] = _OBST_RGB
+    return img
+
+
+def figure4_rows(
+    classes: np.ndarray, mask: np.ndarray, inpainted: np.ndarray, gt: np.ndarray
+) -> list[list[np.ndarray]]:
+    """One scene of Figure 4: a semantic row (input with its mask white, inpainted, GT) and an
+    obstacle row of the same maps."""
+    maps = (classes, inpainted, gt)
+    return [
+        [render_bev(classes, mask), render_bev(inpainted), render_bev(gt)],
+        [obstacle_rgb(m) for m in maps],
+    ]
+
+
+def _result(drive: Mapping) -> TrialResult:
+    path = tuple(map(tuple, np.asarray(drive["path"], np.int64).reshape(-1, 2).tolist()))
+    disc = tuple(map(tuple, np.asarray(drive["discovered"], np.int64).reshape(-1, 2).tolist()))
+    return TrialResult(Outcome(drive["outcome"]), int(drive["moves"]), int(drive["replans"]),
+                       path, discovered=disc)
+
+
+def figure5_row(beliefs: Mapping[str, np.ndarray], figure: Mapping) -> list[np.ndarray]:
+    """One scene of Figure 5: the stored drive of its figure trial over each column's belief
+    (``planning.evaluate.draw_paths``), labelled with its moves and replans."""
+    shape = next(iter(beliefs.values())).shape
+    trial = TrialSet(StartMode.FIXED, 0, shape,
+                     (Trial(tuple(figure["start"]), tuple(figure["goal"])),))
+    row = []
+    for name in FIG5_COLUMNS:
+        drive = figure["drives"][name]
+        img = np.ascontiguousarray(draw_paths(beliefs[name], [_result(drive)], trial,
+                                              min_size=300))
+        label = f"{drive['moves']} moves, {drive['replans']} replans"
+        if drive["outcome"] != "reached":
+            label += f" ({drive['outcome']})"
+        (w, h), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        y = img.shape[0] - 6
+        cv2.rectangle(img, (0, y - h - 4), (w + 8, img.shape[0]), (255, 255, 255), -1)
+        cv2.putText(img, label, (4, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+        row.append(img)
+    return row
+
+
+def write_figure(path: Path, rows: list[list[np.ndarray]], columns: Sequence[str]) -> None:
+    """Tile rows of equally sized RGB images under column titles; write the PNG atomically."""
+    write_png(path, example_grid(rows, columns))
+
+
+def _summary(d: Mapping) -> MapSummary:
+    def stat(s: Mapping) -> Stat:
+        return Stat(s["mean"], s["std"], int(s["n"]))
+
+    return MapSummary(int(d["trials"]), int(d["reached"]), int(d["no_path"]), int(d["budget"]),
+                      stat(d["path_steps_moves"]), stat(d["replans"]), stat(d["replans_no_path"]))
+
+
+def _met(flag: bool | None) -> str:
+    return "n/a" if flag is None else ("**met**" if flag else "**missed**")
+
+
+def _value(v: object) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{100 * v:.1f}%"
+    return str(v)
+
+
+def _aggregate_table(agg: Mapping, mode: str) -> list[str]:
+    cols = list(agg["columns"])
+    lines = [
+        f"#### {_MODE_TITLE[mode].capitalize()}: {agg['scenes']} scenes, "
+        f"{agg['paired_trials']} paired trials ({agg['paired_scenes']} scenes with any)",
+        "",
+        "| | " + " | ".join(cols) + " |",
+        "|---|" + "---:|" * len(cols),
+    ]
+    rows = (
+        ("path steps (moves)", lambda c: fmt_ci(c["steps"])),
+        ("replans", lambda c: fmt_ci(c["replans"], 2)),
+        ("replans (no path found)", lambda c: fmt_ci(c["replans_no_path"], 2)),
+        ("success", lambda c: fmt_ci(c["success"], 1, pct=True)),
+    )
+    for label, cell in rows:
+        lines.append(f"| {label} | " + " | ".join(cell(agg["columns"][c]) for c in cols) + " |")
+    return lines + [""]
+
+
+def _cuts_table(overall: Mapping) -> list[str]:
+    lines = [
+        "| column | start | path steps cut | replans cut | baseline-to-GT gap closed |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for c in COLUMNS:
+        if c in (BASELINE,):
+            continue
+        for mode in ("fixed", "random", "both"):
+            a = overall[mode]
+            v = a["vs_baseline"][c]
+            gap = fmt_ci(a["gap_closed"][c], 1, pct=True) if c in a["gap_closed"] else "-"
+            lines.append(
+                f"| {c} | {mode} | {fmt_ci(v['steps_cut'], 1, pct=True)} | "
+                f"{fmt_ci(v['replans_cut'], 1, pct=True)} | {gap} |"
+            )
+    return lines + [""]
+
+
+def _bucket_table(buckets: Mapping) -> list[str]:
+    cols = list(COLUMNS)
+    lines = [
+        "| bucket | start | scenes | " + " | ".join(cols) + " |",
+        "|---|---|---:|" + "---:|" * len(cols),
+    ]
+    for b, per_mode in buckets.items():
+        for mode in ("fixed", "random"):
+            a = per_mode[mode]
+            cells = []
+            for c in cols:
+                s, r = a["columns"][c]["steps"]["mean"], a["columns"][c]["replans"]["mean"]
+                cells.append("-" if s is None else f"{s:.1f} / {r:.2f}")
+            lines.append(f"| {b} | {mode} | {a['scenes']} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
+    """The ``## Reproduction`` section from a results document (``reproduce``'s return)."""
+    s = doc["settings"]
+    lid = doc["planning"]["lidar"]
+    grid = doc["planning_grid"]
+    t = doc["timing_s"]
+    lines = [HEADING, ""]
+    if doc.get("quick"):
+        lines += ["**Quick run (reduced settings): a smoke test of the pipeline, not results.**",
+                  ""]
+    lines += [
+        f"Command: `{doc['command'] or 'imagine reproduce'}` on {doc['machine']}; "
+        f"{t['total']:.0f} s in all. Weights `{doc['weights']['path']}` (version "
+        f"{doc['weights']['version']}, network at 1/{doc['weights']['pool_factor']} of the map "
+        "resolution).",
+        "",
+        f"Test sequence {doc['test']['sequence']}: {doc['test']['pairs']} pairs "
+        f"({doc['test']['train_pairs']} training pairs in 00-09). Planning on a "
+        f"{grid['shape'][0]}x{grid['shape'][1]} grid of {grid['cell_m']:g} m cells (the map grid"
+        + (f" pooled by {grid['factor']}, a coarse cell occupied if any fine cell is"
+           if grid["factor"] > 1 else "")
+        + "; the method planned on about 0.23 m cells), sensor range "
+        f"{s['sim']['sensor_range']:g} cells, full 360-degree sense every "
+        f"{s['sim']['sense_every']} moves, {s['trials']} trials per start mode and scene "
+        f"(fixed: Gaussian with sigma {s['sigma']:g} cells around the sensor cell; random: "
+        f"uniform), seed {s['seed']}. The robot drives over "
+        + " / ".join("the complete world-truth BEV (`target_world`)" if g == "target_world"
+                     else "the voxel ground truth (`target`)" for g in doc["test"]["planning_gt"])
+        + "; unknown ground-truth cells count as free. Path steps are moves (the method counted "
+        "visited cells, moves + 1). Columns: `input` = the lidar BEV with unknown = free (the "
+        "baseline), `inpainted` = the network's argmax map (ours), `nearest` = nearest-label "
+        "fill, `probabilistic` = planning on the network's obstacle probability (below), `GT`.",
+        "",
+        "### Inpainting (lidar input)",
+        "",
+        "Scores in percent inside the inpaint mask (the method's mIoU) against the voxel target; "
+        "`free` is unknown-as-free (road), `majority` the scan's most common class.",
+        "",
+    ]
+    scores = doc["inpainting"]["lidar"]
+    lines += [results_markdown(scores["voxel"])]
+    if "world" in scores:
+        lines += ["Against the complete world truth (`target_world`):", "",
+                  results_markdown(scores["world"])]
+    lines += [f"Stereo input: {doc['stereo']['reason']}.", ""]
+
+    sc = lid["scenes"]
+    lines += [
+        "### Planning: scenes",
+        "",
+        f"Rule: the {doc['test']['pairs']} test frames sorted by difficulty (the share of the "
+        f"hull that is unknown), {len(sc)} frames at evenly spaced quantiles; easy / medium / "
+        "hard = terciles of those by difficulty; the showcase scene of a bucket is its middle "
+        f"frame. {lid['scenes_computed']} scenes computed in this run, the rest read from the "
+        "cache.",
+        "",
+        "| bucket | scenes | difficulty range | showcase |",
+        "|---|---:|---|---|",
+    ]
+    for b, key in lid["showcase"].items():
+        members = [x for x in sc if x["bucket"] == b]
+        d = [x["difficulty"] for x in members]
+        lines.append(f"| {b} | {len(members)} | {min(d):.3f} - {max(d):.3f} | "
+                     f"{key.replace('_', '/')} |")
+    lines += [
+        "",
+        f"### Planning: aggregate over {len(sc)} scenes",
+        "",
+        "mean over scenes of each scene's mean over the trials that reached the goal on every "
+        "column (paired), [95% bootstrap CI over scenes]; success and replans (no path found) "
+        "pooled over all trials.",
+        "",
+    ]
+    for mode in ("fixed", "random"):
+        lines += _aggregate_table(lid["overall"][mode], mode)
+    lines += ["Relative to the baseline (`input`), paired, [95% CI]:", "",
+              *_cuts_table(lid["overall"]),
+              "By difficulty bucket, path steps / replans (paired means):", "",
+              *_bucket_table(lid["buckets"])]
+
+    lines += ["### Targets", "", "| target (inpainted vs baseline) | fixed start | random start "
+              "| |", "|---|---:|---:|---|"]
+    for row in lid["targets"]:
+        v = row["values"]
+        lines.append(f"| {row['target']} | {_value(v.get('fixed'))} | {_value(v.get('random'))} "
+                     f"| {_met(row['met'])} |")
+    lines += ["", "A target is met when it holds for both start modes.", ""]
+
+    lines += ["### Per-scene tables (the method's Table 1)", "",
+              "Each column over its own trials, as the method reports: mean (std) over the trials "
+              "that reached the goal.", ""]
+    frames = {x["sequence"] + "_" + x["frame"]: x for x in sc}
+    for b, key in lid["showcase"].items():
+        for mode in ("fixed", "random"):
+            summ = {c: _summary(d) for c, d in lid["per_scene"][key][mode].items()}
+            title = (f"{b.capitalize()} scene {key.replace('_', '/')} (difficulty "
+                     f"{frames[key]['difficulty']:.3f}), {_MODE_TITLE[mode]}")
+            lines += [markdown_table(summ, title).replace("### ", "#### ", 1)]
+
+    lam = doc["lambda"]
+    lines += [
+        "### Probabilistic fill",
+        "",
+        f"Cells with obstacle probability p >= {s['p_block']:g} are blocked (observed "
+        "obstacles have p = 1); every other cell costs 1 + lambda * p per unit of move length "
+        "(observed free cells p = 0; cells outside the hull cost 1, unknown = free as in the "
+        "other columns). Sensing resets seen free cells to cost 1; replanning triggers as for the "
+        "other columns (a believed obstacle on the path). "
+        f"lambda = {lam['chosen']:g} ({lam['source']}).",
+        "",
+    ]
+    if lam["means"]:
+        n = len(lam["scenes"])
+        lines += [
+            f"Search on {n} training scenes (the same quantile rule on sequences 00-09), "
+            f"{s['train_trials']} trials per start mode: mean over scenes of the path steps over "
+            "trials reached under every lambda.",
+            "",
+            "| lambda | " + " | ".join(lam["means"]) + " |",
+            "|---|" + "---:|" * len(lam["means"]),
+            "| path steps | " + " | ".join(f"{v:.2f}" for v in lam["means"].values()) + " |",
+            "",
+        ]
+
+    figs = doc["figures"]
+    lines += ["### Figures", ""]
+    if "fig4" in figs:
+        lines += [
+            f"![Figure 4]({img_prefix}/{figs['fig4']})",
+            "",
+            "Figure 4 layout: columns lidar input (white: inpaint mask) | inpainted | ground "
+            "truth the robot drives over (stereo columns: " + doc["stereo"]["reason"] + "); "
+            "rows per scene (easy, "
+            "medium, hard): semantic, then obstacles (dark obstacle, white free, grey unknown).",
+            "",
+        ]
+    if "fig5" in figs:
+        lines += [
+            f"![Figure 5]({img_prefix}/{figs['fig5']})",
+            "",
+            "Figure 5: one fixed-start trial per showcase scene (the trial reached on every "
+            "map whose baseline drive is longest relative to the GT drive), driven on the "
+            "input, inpainted, probabilistic and GT beliefs: blue the driven path, red the "
+            "obstacles discovered while driving, green the start, magenta the goal.",
+            "",
+        ]
+    lines += ["### Timing", "", "| stage | seconds |", "|---|---:|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in t.items()]
+    if not doc.get("quick"):
+        lines += ["", f"Target: a full run under an hour on this machine: "
+                  f"{_met(t['total'] < 3600)} ({t['total'] / 60:.1f} min, "
+                  f"{s['jobs']} worker processes)."]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def replace_section(text: str, heading: str, body: str) -> str:
+    """Replace the section that starts at the line ``heading`` and runs to the next heading of
+    the same or a higher level (or the end) with ``body``; append it when absent."""
+    level = len(heading) - len(heading.lstrip("#"))
+    lines = text.splitlines(keepends=True)
+
+    def is_stop(line: str) -> bool:
+        stripped = line.lstrip("#")
+        n = len(line) - len(stripped)
+        return 0 < n <= level and stripped.startswith(" ")
+
+    start = next((i for i, ln in enumerate(lines) if ln.rstrip() == heading), None)
+    body = body.rstrip("\n") + "\n"
+    if start is None:
+        head = text.rstrip("\n")
+        return (head + "\n\n" if head else "") + body
+    end = next((i for i in range(start + 1, len(lines)) if is_stop(lines[i])), len(lines))
+    tail = "".join(lines[end:])
+    return "".join(lines[:start]) + body + ("\n" + tail if tail else "")
+
+
+def update_section(path: Path, heading: str, body: str) -> None:
+    """Replace (or add) one section of a shared Markdown file in place, atomically, under an
+    advisory lock so two writers of different sections do not lose each other's edits."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = path.parent / f".{path.name}.lock"
+    with lock.open("a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            old = path.read_text() if path.exists() else "# Results\n"
+            atomic_write_text(path, replace_section(old, heading, body))
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)

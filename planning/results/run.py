@@ -1,0 +1,546 @@
+"""The orchestration of ``imagine reproduce``: inference, the inpainting scores, the lambda
+search, the planning study, the aggregates, the figures and the Markdown section.
+
+Output folder (``--out``)::
+
+    settings.json                   the settings of the last run
+    results.json                    every number of the report (format imagine-reproduce/1)
+    reproduction.md                 the report section (the same text goes into --docs)
+    img/reproduction_fig4.png       the method's Figure 4 (inputs, inpainted, GT; 3 scenes)
+    img/reproduction_fig5.png       the method's Figure 5 (one trial's drives, 3 scenes)
+    inpainting_lidar.json           inpainting scores (cached)
+    lambda_search.json              the probabilistic fill's lambda search (cached)
+    scenes/lidar/XX_NNNNNN.json     one scene's trials and per-trial records (cached)
+    cache/inpaint/VERSION/lidar/XX/NNNNNN.npz   the network's output per frame (cached)
+
+Every cached file records a key of the settings it depends on and is recomputed when the key
+differs, so a rerun with the same settings skips finished work and a changed setting redoes
+exactly what it touches. Scenes run in worker processes (``jobs``); each scene is deterministic
+by itself, so the results do not depend on ``jobs``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import multiprocessing
+import os
+import platform
+import shutil
+import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from perception.atomic import atomic_save_npz, atomic_write_json, atomic_write_text
+from perception.inpainting.data import load_pair
+from perception.inpainting.evaluate import default_fills, evaluate_pairs
+from perception.inpainting.infer import DEFAULT_WEIGHTS, Inpainter
+from planning.evaluate import summarize
+from planning.grid import UnknownPolicy, downsample_occupied, obstacle_grid
+from planning.probabilistic import DEFAULT_LAMBDAS, ProbConfig, choose_lambda
+from planning.results import report
+from planning.results.scenes import (
+    BUCKETS,
+    Frame,
+    assign_buckets,
+    load_frames,
+    select_scenes,
+    showcase,
+)
+from planning.results.stats import Targets, aggregate, check_targets, combine_modes
+from planning.results.study import (
+    BASELINE,
+    COLUMNS,
+    GT,
+    OURS,
+    LambdaJob,
+    SceneJob,
+    build_maps,
+    records_to_results,
+    run_lambda_scene,
+    run_scene,
+    scene_seed,
+)
+from planning.simulate import SimConfig
+
+__all__ = ["ReproConfig", "reproduce", "TEST_SEQUENCE", "TRAIN_SEQUENCES", "FORMAT"]
+
+FORMAT = "imagine-reproduce/1"
+TEST_SEQUENCE = "10"
+TRAIN_SEQUENCES: tuple[str, ...] = tuple(f"{i:02d}" for i in range(10))
+MODES = ("fixed", "random")
+
+
+@dataclass(frozen=True)
+class ReproConfig:
+    """Settings of one ``reproduce`` run (distances in planning cells)."""
+
+    data: Path
+    out: Path
+    weights: Path = DEFAULT_WEIGHTS
+    docs: Path | None = None  # Markdown file whose "## Reproduction" section is replaced
+    sk_root: Path | None = None  # SemanticKITTI root, for the stereo study
+    jobs: int = 1
+    seed: int = 0
+    scenes: int = 30
+    trials: int = 50
+    train_scenes: int = 10
+    train_trials: int = 20
+    lambdas: tuple[float, ...] = DEFAULT_LAMBDAS
+    lam: float | None = None  # fixed lambda: no search
+    p_block: float = 0.9
+    plan_factor: int = 1  # planning grid = map grid pooled by this (1: 0.2 m, 2: 0.4 m)
+    sim: SimConfig = field(default_factory=SimConfig)
+    sigma: float = 10.0  # fixed start: Gaussian std around the sensor cell, planning cells
+    eval_pairs: int = 0  # test pairs scored for inpainting (0: all)
+    boot: int = 2000  # bootstrap resamples
+    stereo: bool = True
+    quick: bool = False
+    progress: bool = True
+    command: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("jobs", "scenes", "trials", "train_scenes", "train_trials", "plan_factor",
+                     "boot"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval_pairs < 0:
+            raise ValueError(f"eval_pairs must be >= 0, got {self.eval_pairs}")
+        if not self.lambdas and self.lam is None:
+            raise ValueError("give at least one lambda to search, or a fixed lambda")
+        ProbConfig(self.lam if self.lam is not None else 1.0, self.p_block)  # validates
+        for lam in self.lambdas:
+            ProbConfig(lam, self.p_block)
+        if not self.sigma > 0:
+            raise ValueError(f"sigma must be > 0, got {self.sigma}")
+
+    @classmethod
+    def quick_defaults(cls) -> dict[str, Any]:
+        """The reduced study of ``--quick`` (options given explicitly still win)."""
+        return {"scenes": 3, "trials": 5, "train_scenes": 2, "train_trials": 3,
+                "eval_pairs": 8, "boot": 500, "stereo": False}
+
+
+def _key(obj: Any) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    h = hashlib.sha1()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+
+
+class InpaintCache:
+    """The network's output per frame, kept on disk under ``root/VERSION/KIND/XX/NNNNNN.npz``
+    with a digest of the input it was computed from (a changed pair is recomputed)."""
+
+    def __init__(self, inpainter: Inpainter, root: Path) -> None:
+        self.inpainter = inpainter
+        self.root = Path(root) / inpainter.version
+        self.computed = 0
+        self.seconds = 0.0
+
+    def get(
+        self, kind: str, frame: Frame, classes: np.ndarray, mask: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """-> (completed classes (H, W) uint8, obstacle probability (H, W) float32, seconds
+        the network took on this frame when it was computed)."""
+        path = self.root / kind / frame.sequence / f"{frame.frame}.npz"
+        digest = _digest(classes, mask)
+        if path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    if str(z["digest"]) == digest:
+                        return z["classes"], z["obstacle_prob"], float(z["seconds"])
+            except (KeyError, ValueError, OSError):
+                pass  # unreadable or stale: recompute below
+        t0 = time.perf_counter()
+        res = self.inpainter(classes, mask)
+        dt = time.perf_counter() - t0
+        self.seconds += dt
+        self.computed += 1
+        atomic_save_npz(path, classes=res.classes, obstacle_prob=res.obstacle_prob,
+                        digest=np.array(digest), seconds=np.array(dt))
+        return res.classes, res.obstacle_prob, dt
+
+
+def _pool_map(
+    fn: Callable[[Any], dict],
+    jobs: Iterable[tuple[str, Callable[[], Any]]],
+    n_jobs: int,
+    total: int,
+    desc: str,
+    progress: bool,
+) -> Iterator[tuple[str, dict]]:
+    """Yield (key, fn(make())) for each (key, make) as results arrive; ``make`` runs in this
+    process (inference), ``fn`` in one of ``n_jobs`` spawned workers (inline when 1)."""
+    bar = tqdm(total=total, desc=desc, unit="scene", disable=not progress)
+    with bar:
+        if n_jobs == 1:
+            for key, make in jobs:
+                yield key, fn(make())
+                bar.update()
+            return
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx) as pool:
+            pending: dict[Future, str] = {}
+            for key, make in jobs:
+                pending[pool.submit(fn, make())] = key
+                # Keep at most 2 jobs per worker queued: the inputs stay small in memory.
+                while len(pending) >= 2 * n_jobs:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        yield pending.pop(f), f.result()
+                        bar.update()
+            for f in list(pending):
+                yield pending.pop(f), f.result()
+                bar.update()
+
+
+def _evenly(files: list[Path], n: int) -> list[Path]:
+    if n <= 0 or n >= len(files):
+        return files
+    idx = np.unique(np.round(np.linspace(0, len(files) - 1, n)).astype(int))
+    return [files[i] for i in idx]
+
+
+def _has_world(path: Path) -> bool:
+    with np.load(path, allow_pickle=False) as z:
+        return "target_world" in z.files
+
+
+class _Lookup:
+    """A fill that returns precomputed network outputs, found by the digest of its input."""
+
+    def __init__(self, table: dict[str, np.ndarray]) -> None:
+        self.table = table
+
+    def __call__(self, classes: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        return self.table[_digest(np.asarray(classes, np.uint8), np.asarray(mask, bool))]
+
+
+def _inpainting_scores(
+    cfg: ReproConfig, frames: list[Frame], cache: InpaintCache, kind: str
+) -> dict:
+    """evaluate_pairs for ours and the simple fills, on the voxel target (the method's) and on
+    the world truth when every pair has one. Cached in OUT/inpainting_KIND.json."""
+    files = _evenly(sorted(f.path for f in frames), cfg.eval_pairs)
+    by_path = {f.path: f for f in frames}
+    key = _key({"v": 1, "weights": cache.inpainter.version, "files": [str(p) for p in files],
+                "digests": [_digest(*load_pair(p, "voxel")[:2]) for p in files]})
+    path = cfg.out / f"inpainting_{kind}.json"
+    old = _read_json(path)
+    if old and old.get("key") == key:
+        return old["scores"]
+    table: dict[str, np.ndarray] = {}
+    seconds = []
+    for p in tqdm(files, desc=f"inpaint {kind}", unit="pair", disable=not cfg.progress):
+        inp, mask, _ = load_pair(p, "voxel")
+        done, _, dt = cache.get(kind, by_path[p], inp, mask)
+        table[_digest(inp, mask)] = done
+        seconds.append(dt)
+    fills = default_fills(_Lookup(table))
+    scores: dict[str, Any] = {}
+    targets = ["voxel"] + (["world"] if all(_has_world(p) for p in files) else [])
+    for target in targets:
+        scores[target], _ = evaluate_pairs(files, fills, target, examples=0, progress=False)
+        # The fill only looked its answer up: report the network's own time per pair.
+        scores[target]["methods"]["ours"]["ms_per_pair"] = round(1000 * float(np.mean(seconds)), 2)
+    atomic_write_json(path, {"key": key, "scores": scores})
+    return scores
+
+
+def _plan_gt(path: Path) -> tuple[np.ndarray, str]:
+    """The truth the robot drives over: target_world when present, else the voxel target."""
+    src = "target_world" if _has_world(path) else "target"
+    return load_pair(path, "world" if src == "target_world" else "voxel")[2], src
+
+
+def _lambda_search(
+    cfg: ReproConfig, train: list[Frame], cache: InpaintCache
+) -> dict:
+    """Choose lambda on training scenes (cached in OUT/lambda_search.json)."""
+    if cfg.lam is not None:
+        return {"chosen": float(cfg.lam), "source": "given (--lambda)", "means": {},
+                "scenes": []}
+    chosen = select_scenes(train, cfg.train_scenes)
+    if not chosen:
+        raise ValueError(
+            f"{cfg.data}: no training pairs (sequences 00-09) to choose lambda on; "
+            "pass --lambda to fix it"
+        )
+    key = _key({"v": 1, "weights": cache.inpainter.version, "lambdas": list(cfg.lambdas),
+                "p_block": cfg.p_block, "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
+                "trials": cfg.train_trials, "seed": cfg.seed, "sigma": cfg.sigma,
+                "scenes": [f.key for f in chosen]})
+    path = cfg.out / "lambda_search.json"
+    old = _read_json(path)
+    if old and old.get("key") == key:
+        return old["result"]
+
+    def make(f: Frame) -> Callable[[], LambdaJob]:
+        def build() -> LambdaJob:
+            inp, mask, _ = load_pair(f.path, "voxel")
+            gt_classes, _ = _plan_gt(f.path)
+            _, prob, _ = cache.get("lidar", f, inp, mask)
+            gt = downsample_occupied(obstacle_grid(gt_classes, UnknownPolicy.FREE),
+                                     cfg.plan_factor)
+            return LambdaJob(f.key, prob, gt, tuple(float(x) for x in cfg.lambdas), cfg.p_block,
+                             cfg.plan_factor, cfg.train_trials,
+                             scene_seed(cfg.seed, f.sequence, f.frame), cfg.sigma, cfg.sim)
+        return build
+
+    per_scene = dict(_pool_map(run_lambda_scene, ((f.key, make(f)) for f in chosen), cfg.jobs,
+                               len(chosen), "lambda search", cfg.progress))
+    scores = [{float(k): v for k, v in per_scene[f.key]["scores"].items()} for f in chosen]
+    best, means = choose_lambda(scores)
+    result = {
+        "chosen": best,
+        "source": "search on training scenes",
+        "means": {str(k): v for k, v in means.items()},
+        "scenes": [{**f.to_dict(), **per_scene[f.key]} for f in chosen],
+    }
+    atomic_write_json(path, {"key": key, "result": result})
+    return result
+
+
+def _planning(
+    cfg: ReproConfig, kind: str, selected: list[Frame], cache: InpaintCache, lam: float
+) -> tuple[dict[str, dict], int]:
+    """Run (or load) every selected scene's study -> ({frame key: scene document}, number of
+    scenes computed in this run)."""
+    prob = ProbConfig(lam, cfg.p_block)
+    key = _key({"v": 1, "weights": cache.inpainter.version, "kind": kind, "lam": lam,
+                "p_block": cfg.p_block, "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
+                "trials": cfg.trials, "seed": cfg.seed, "sigma": cfg.sigma})
+    folder = cfg.out / "scenes" / kind
+    docs: dict[str, dict] = {}
+    todo: list[Frame] = []
+    for f in selected:
+        old = _read_json(folder / f"{f.key}.json")
+        if old and old.get("key") == key and old.get("digest") == _digest(
+            *load_pair(f.path, "voxel")[:2]
+        ):
+            docs[f.key] = old
+        else:
+            todo.append(f)
+    meta: dict[str, dict] = {}
+
+    def make(f: Frame) -> Callable[[], SceneJob]:
+        def build() -> SceneJob:
+            inp, mask, _ = load_pair(f.path, "voxel")
+            gt_classes, src = _plan_gt(f.path)
+            done, p, _ = cache.get(kind, f, inp, mask)
+            maps = build_maps(inp, mask, done, p, gt_classes, prob, cfg.plan_factor)
+            meta[f.key] = {"gt_source": src, "digest": _digest(inp, mask)}
+            return SceneJob(f.key, maps, cfg.trials, scene_seed(cfg.seed, f.sequence, f.frame),
+                            cfg.sigma, cfg.sim)
+        return build
+
+    by_key = {f.key: f for f in todo}
+    for k, doc in _pool_map(run_scene, ((f.key, make(f)) for f in todo), cfg.jobs, len(todo),
+                            f"planning ({kind})", cfg.progress):
+        full = {"key": key, **meta[k], "frame": by_key[k].to_dict(), **doc}
+        atomic_write_json(folder / f"{k}.json", full)
+        docs[k] = full
+    return {f.key: docs[f.key] for f in selected}, len(todo)
+
+
+def _summaries(doc: dict) -> dict[str, dict]:
+    """mode -> column -> the method's MapSummary of one scene."""
+    return {
+        mode: {c: summarize(records_to_results(doc["records"][mode][c])) for c in COLUMNS}
+        for mode in MODES
+    }
+
+
+def _aggregates(cfg: ReproConfig, docs: dict[str, dict], buckets: dict[str, str]) -> dict:
+    def agg(keys: list[str]) -> dict:
+        out = {}
+        for mode in (*MODES, "both"):
+            recs = [
+                combine_modes([docs[k]["records"][m] for m in MODES]) if mode == "both"
+                else docs[k]["records"][mode]
+                for k in keys
+            ]
+            out[mode] = aggregate(recs, COLUMNS, BASELINE, GT, boot=cfg.boot, seed=cfg.seed)
+        return out
+
+    keys = list(docs)
+    overall = agg(keys)
+    per_bucket = {b: agg([k for k in keys if buckets[k] == b]) for b in BUCKETS
+                  if any(buckets[k] == b for k in keys)}
+    targets = check_targets({m: overall[m] for m in MODES},
+                            {b: {m: a[m] for m in MODES} for b, a in per_bucket.items()},
+                            OURS, BASELINE, Targets())
+    return {"overall": overall, "buckets": per_bucket, "targets": targets}
+
+
+def _stereo_status(cfg: ReproConfig) -> str:
+    """Why the stereo study does not run (it is not wired in this build)."""
+    if not cfg.stereo:
+        return "skipped (--quick or --no-stereo)"
+    if importlib.util.find_spec("perception.pipeline") is None:
+        return ("not available: the stereo pipeline (perception.pipeline: SGBM + default "
+                "segmenter to a BEV map) is not part of this build")
+    if cfg.sk_root is None:
+        return "not available: no --sk-root given (the SemanticKITTI root with image_2/image_3)"
+    return ("not available: the stereo pipeline exists but is not wired into reproduce yet "
+            "(planned: stereo_to_points + points_to_bev_map on image_2/image_3 of sequence 10)")
+
+
+def _figures(
+    cfg: ReproConfig, selected: list[Frame], docs: dict[str, dict], cache: InpaintCache,
+    lam: float, img_dir: Path,
+) -> dict[str, str]:
+    """Figure 4 and Figure 5 for the showcase scenes -> {figure: file name}."""
+    shows = showcase(selected)
+    prob = ProbConfig(lam, cfg.p_block)
+    fig4_rows: list[list[np.ndarray]] = []
+    fig5_rows: list[list[np.ndarray]] = []
+    for f in shows.values():
+        inp, mask, _ = load_pair(f.path, "voxel")
+        gt_classes, _ = _plan_gt(f.path)
+        done, p, _ = cache.get("lidar", f, inp, mask)
+        fig4_rows += report.figure4_rows(inp, mask, done, gt_classes)
+        maps = build_maps(inp, mask, done, p, gt_classes, prob, cfg.plan_factor)
+        fig5_rows.append(report.figure5_row(maps.beliefs, docs[f.key]["figure"]))
+    out: dict[str, str] = {}
+    if fig4_rows:
+        report.write_figure(img_dir / report.FIG4, fig4_rows, report.FIG4_COLUMNS)
+        out["fig4"] = report.FIG4
+    if fig5_rows:
+        report.write_figure(img_dir / report.FIG5, fig5_rows, report.FIG5_COLUMNS)
+        out["fig5"] = report.FIG5
+    return out
+
+
+def reproduce(cfg: ReproConfig) -> dict:
+    """Run the whole study (see the module docstring) -> the results document."""
+    t_start = time.perf_counter()
+    timing: dict[str, float] = {}
+    out = cfg.out
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out}: exists and is not a folder")
+    if not Path(cfg.data).is_dir():
+        raise FileNotFoundError(f"--data {cfg.data}: pair folder not found")
+    weights = Path(cfg.weights)
+    if not weights.is_file():
+        raise FileNotFoundError(
+            f"--weights {weights}: inpainting weights not found (train with 'imagine train' "
+            "and pass RUN_DIR/inpaint.pt)"
+        )
+    test = load_frames(cfg.data, [TEST_SEQUENCE])
+    if not test:
+        raise ValueError(f"--data {cfg.data}: no pairs of the test sequence {TEST_SEQUENCE} "
+                         f"({cfg.data}/{TEST_SEQUENCE}/*.npz)")
+    train = load_frames(cfg.data, list(TRAIN_SEQUENCES))
+    out.mkdir(parents=True, exist_ok=True)
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
+    atomic_write_json(out / "settings.json", settings)
+
+    t0 = time.perf_counter()
+    inpainter = Inpainter.load(weights)
+    cache = InpaintCache(inpainter, out / "cache" / "inpaint")
+    timing["load weights"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    scores = _inpainting_scores(cfg, test, cache, "lidar")
+    timing["inpainting scores"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    lam_doc = _lambda_search(cfg, train, cache)
+    lam = float(lam_doc["chosen"])
+    timing["lambda search"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    selected = select_scenes(test, cfg.scenes)
+    buckets = assign_buckets(selected)
+    docs, computed = _planning(cfg, "lidar", selected, cache, lam)
+    timing["planning study"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    aggregates = _aggregates(cfg, docs, buckets)
+    timing["aggregates"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    img_dir = out / "img"
+    figures = _figures(cfg, selected, docs, cache, lam, img_dir)
+    timing["figures"] = time.perf_counter() - t0
+    timing["network inference (within the stages above)"] = cache.seconds
+    timing["total"] = time.perf_counter() - t_start
+
+    shows = showcase(selected)
+    gt_sources = sorted({d["gt_source"] for d in docs.values()})
+    doc: dict[str, Any] = {
+        "format": FORMAT,
+        "command": cfg.command,
+        "quick": cfg.quick,
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}",
+        "settings": settings,
+        "weights": {"path": str(weights), "version": inpainter.version,
+                    "pool_factor": inpainter.pool_factor},
+        "test": {"sequence": TEST_SEQUENCE, "pairs": len(test), "train_pairs": len(train),
+                 "planning_gt": gt_sources},
+        "planning_grid": {"shape": next(iter(docs.values()))["shape"],
+                          "cell_m": _cell_m(test[0].path) * cfg.plan_factor,
+                          "factor": cfg.plan_factor},
+        "inpainting": {"lidar": scores},
+        "stereo": {"available": False, "reason": _stereo_status(cfg)},
+        "lambda": lam_doc,
+        "planning": {
+            "lidar": {
+                "scenes": [{**f.to_dict(), "bucket": buckets[f.key],
+                            "gt_source": docs[f.key]["gt_source"]} for f in selected],
+                "scenes_computed": computed,
+                "showcase": {b: f.key for b, f in shows.items()},
+                "per_scene": {k: {m: {c: s.to_dict() for c, s in per.items()}
+                                  for m, per in _summaries(d).items()}
+                              for k, d in docs.items()},
+                **aggregates,
+            }
+        },
+        "figures": figures,
+        "inference_computed": cache.computed,
+        "timing_s": {k: round(v, 2) for k, v in timing.items()},
+    }
+    atomic_write_json(out / "results.json", doc)
+    text = report.section_markdown(doc, "img")
+    atomic_write_text(out / "reproduction.md", text)
+    if cfg.docs is not None:
+        docs_img = Path(cfg.docs).parent / "img"
+        for name in figures.values():
+            docs_img.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(img_dir / name, docs_img / f".{name}.tmp")
+            os.replace(docs_img / f".{name}.tmp", docs_img / name)
+        report.update_section(Path(cfg.docs), report.HEADING, text)
+    return doc
+
+
+def _cell_m(path: Path) -> float:
+    """The pair's cell size in metres (from its meta; 0.2 when absent)."""
+    from perception.inpainting.data import pair_meta
+
+    return float(pair_meta(path).get("grid", {}).get("resolution", 0.2))
+
+
+def with_quick(cfg: ReproConfig, explicit: set[str]) -> ReproConfig:
+    """``cfg`` with the quick defaults for every field not in ``explicit``."""
+    return replace(cfg, quick=True,
+                   **{k: v for k, v in ReproConfig.quick_defaults().items() if k not in explicit})

@@ -1,0 +1,278 @@
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from perception.atomic import atomic_save_npz
+from perception.inpainting.checkpoint import save_export
+from perception.inpainting.config import InpaintConfig
+from perception.inpainting.model import InpaintNet
+from planning.demo import make_demo
+from planning.evaluate import summarize
+from planning.results.report import replace_section, update_section
+from planning.results.scenes import Frame, assign_buckets, difficulty, select_scenes, showcase
+from planning.results.stats import aggregate, check_targets, combine_modes, scene_means
+from planning.results.study import COLUMNS, records_to_results
+from service.cli import main
+
+# ---------------------------------------------------------------- scenes
+
+
+def test_difficulty_is_the_unknown_share_of_the_hull() -> None:
+    classes = np.zeros((4, 4), np.uint8)
+    classes[0, :3] = 9  # 3 observed
+    mask = np.zeros((4, 4), bool)
+    mask[1:3, :3] = True  # 6 unknown in the hull
+    mask[0, 0] = True  # observed: not unknown
+    assert difficulty(classes, mask) == pytest.approx(6 / 9)
+    assert difficulty(np.zeros((2, 2), np.uint8), np.zeros((2, 2), bool)) == 0.0
+
+
+def _frames(ds: list[float]) -> list[Frame]:
+    return [Frame(Path(f"{i}.npz"), "10", f"{i:06d}", d) for i, d in enumerate(ds)]
+
+
+def test_scene_selection_spans_the_difficulty_range() -> None:
+    frames = _frames([0.5, 0.1, 0.9, 0.3, 0.7, 0.2, 0.8, 0.4, 0.6])
+    picked = select_scenes(frames, 5)
+    assert [f.difficulty for f in picked] == [0.1, 0.3, 0.5, 0.7, 0.9]
+    assert len(select_scenes(frames, 50)) == 9  # capped at the frames there are
+    buckets = assign_buckets(picked)
+    assert [buckets[f.key] for f in picked] == ["easy", "easy", "medium", "medium", "hard"]
+    shows = showcase(picked)
+    assert {b: f.difficulty for b, f in shows.items()} == {
+        "easy": 0.3, "medium": 0.7, "hard": 0.9
+    }
+    with pytest.raises(ValueError):
+        select_scenes(frames, 0)
+
+
+# ---------------------------------------------------------------- stats
+
+
+def _rec(outcomes: str, moves: list[int], replans: list[int]) -> dict:
+    names = {"r": "reached", "n": "no_path", "b": "budget"}
+    return {"outcome": [names[o] for o in outcomes], "moves": moves, "replans": replans}
+
+
+COLS = ["input", "ours", "GT"]
+
+
+def test_scene_means_use_only_trials_reached_on_every_column() -> None:
+    rec = {
+        "input": _rec("rrr", [30, 40, 99], [3, 5, 9]),
+        "ours": _rec("rrn", [20, 30, 5], [1, 2, 7]),
+        "GT": _rec("rrr", [10, 20, 50], [0, 0, 0]),
+    }
+    steps, replans, n = scene_means(rec, COLS)
+    assert n == 2
+    assert steps.tolist() == [35.0, 25.0, 15.0] and replans.tolist() == [4.0, 1.5, 0.0]
+    none = {c: _rec("n", [1], [1]) for c in COLS}
+    s, _, n0 = scene_means(none, COLS)
+    assert n0 == 0 and np.isnan(s).all()
+
+
+def test_aggregate_cuts_gap_and_intervals() -> None:
+    scenes = [
+        {"input": _rec("rr", [40, 40], [4, 4]), "ours": _rec("rr", [30, 30], [2, 2]),
+         "GT": _rec("rr", [20, 20], [0, 0])},
+        {"input": _rec("rn", [60, 1], [6, 3]), "ours": _rec("rr", [40, 9], [2, 0]),
+         "GT": _rec("rr", [40, 9], [0, 0])},
+        {c: _rec("n", [1], [2]) for c in COLS},  # no paired trial: out of steps/replans
+    ]
+    a = aggregate(scenes, COLS, "input", "GT", boot=300, seed=1)
+    assert (a["scenes"], a["paired_scenes"], a["paired_trials"]) == (3, 2, 3)
+    col = a["columns"]
+    assert col["input"]["steps"]["mean"] == 50.0 and col["ours"]["steps"]["mean"] == 35.0
+    assert col["GT"]["steps"]["mean"] == 30.0
+    assert col["input"]["replans"]["mean"] == 5.0 and col["ours"]["replans"]["mean"] == 2.0
+    assert col["input"]["success"]["mean"] == pytest.approx(3 / 5)
+    assert col["input"]["replans_no_path"]["mean"] == pytest.approx(5 / 2)  # (3 + 2) / 2
+    cut = a["vs_baseline"]["ours"]
+    assert cut["steps_cut"]["mean"] == pytest.approx(0.3)
+    assert cut["replans_cut"]["mean"] == pytest.approx(0.6)
+    assert a["gap_closed"]["ours"]["mean"] == pytest.approx(15 / 20)
+    for ci in (col["ours"]["steps"], cut["steps_cut"], a["gap_closed"]["ours"]):
+        assert ci["lo"] <= ci["mean"] <= ci["hi"]
+    assert col["input"]["steps"]["lo"] == 40.0 and col["input"]["steps"]["hi"] == 60.0
+    # Same seed, same intervals.
+    assert aggregate(scenes, COLS, "input", "GT", boot=300, seed=1) == a
+
+    modes = combine_modes([scenes[0], scenes[1]])
+    assert modes["input"]["moves"] == [40, 40, 60, 1]
+
+    buckets = {"easy": {"fixed": a}, "hard": {"fixed": aggregate(scenes[1:2], COLS, "input",
+                                                                 "GT", boot=50)}}
+    rows = check_targets({"fixed": a}, buckets, "ours", "input")
+    met = {r["target"].split(" >=")[0]: r["met"] for r in rows}
+    assert met["path steps cut"] is True  # 30% >= 25%
+    assert met["replans cut"] is True  # 60% >= 40%
+    assert met["baseline-to-GT gap closed"] is True  # 75% >= 60%
+    assert rows[-1]["met"] is True
+    worse = {"input": _rec("r", [40], [1]), "ours": _rec("r", [50], [5]),
+             "GT": _rec("r", [30], [0])}
+    bad = aggregate([worse], COLS, "input", "GT", boot=50)
+    assert bad["gap_closed"]["ours"]["mean"] == pytest.approx(-1.0)
+    rows = check_targets({"fixed": bad}, {"hard": {"fixed": bad}}, "ours", "input")
+    assert [r["met"] for r in rows] == [False, False, False, False]
+    assert "hard steps" in rows[-1]["values"]["fixed"]
+    # No gap to close (the baseline drive is as short as the GT's): undefined, not "met".
+    flat = {c: _rec("r", [40], [0]) for c in COLS}
+    agg = aggregate([flat], COLS, "input", "GT", boot=50)
+    assert agg["gap_closed"]["ours"]["mean"] is None
+    assert agg["vs_baseline"]["ours"]["replans_cut"]["mean"] is None  # 0 baseline replans
+    assert [r["met"] for r in check_targets({"fixed": agg}, {}, "ours", "input")][1:3] == [
+        None, None]
+
+
+# ---------------------------------------------------------------- docs section
+
+
+def test_replace_section_touches_only_its_own_section(tmp_path: Path) -> None:
+    text = "# Results\n\n## Other\n\nkeep\n\n## Reproduction\n\nold\n### sub\nold too\n\n## Later\nz\n"
+    new = replace_section(text, "## Reproduction", "## Reproduction\n\nnew\n")
+    assert new == "# Results\n\n## Other\n\nkeep\n\n## Reproduction\n\nnew\n\n## Later\nz\n"
+    appended = replace_section("# Results\n\n## Other\nx\n", "## Reproduction", "## Reproduction\ny")
+    assert appended == "# Results\n\n## Other\nx\n\n## Reproduction\ny\n"
+    last = replace_section("## Reproduction\nold\n", "## Reproduction", "## Reproduction\nnew\n")
+    assert last == "## Reproduction\nnew\n"
+    path = tmp_path / "d" / "RESULTS.md"
+    update_section(path, "## Reproduction", "## Reproduction\n\nfirst\n")
+    update_section(path, "## Reproduction", "## Reproduction\n\nsecond\n")
+    assert path.read_text() == "# Results\n\n## Reproduction\n\nsecond\n"
+
+
+# ---------------------------------------------------------------- end to end
+
+
+def _write_pairs(root: Path, seq: str, n: int) -> None:
+    """Tiny pairs from the demo street at 64 x 64, its camera wedge varied per frame (so the
+    difficulty varies) and every other frame mirrored."""
+    for i in range(n):
+        scene = make_demo((64, 64), fov_deg=50.0 + 15.0 * i)
+        arrays = [scene.input, scene.mask, scene.gt]
+        if i % 2:
+            arrays = [a[::-1].copy() for a in arrays]
+        inp, mask, gt = arrays
+        voxel = np.where(mask | (inp > 0), gt, 0).astype(np.uint8)
+        meta = {"sequence": seq, "frame": 5 * i, "grid": {"resolution": 0.2}}
+        atomic_save_npz(root / seq / f"{5 * i:06d}.npz", input=inp, mask=mask, target=voxel,
+                        target_world=gt, meta=np.array(json.dumps(meta)))
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("repro")
+    data = root / "pairs"
+    _write_pairs(data, "00", 2)
+    _write_pairs(data, "10", 4)
+    torch.manual_seed(0)
+    cfg = InpaintConfig(width=4)
+    weights = root / "w.pt"
+    save_export(weights, InpaintNet(cfg), cfg, {"pool_factor": 2})
+    return data, weights
+
+
+def _args(data: Path, weights: Path, out: Path, *extra: str) -> list[str]:
+    return ["reproduce", "--data", str(data), "--weights", str(weights), "--out", str(out),
+            "--quick", "--sensor-range", "10", "--sigma", "4", "--no-progress", *extra]
+
+
+def _scene_records(out: Path) -> dict:
+    return {p.name: json.loads(p.read_text())["records"]
+            for p in sorted((out / "scenes" / "lidar").glob("*.json"))}
+
+
+def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> None:
+    data, weights = tiny
+    docs = tmp_path / "docs" / "RESULTS.md"
+    docs.parent.mkdir()
+    docs.write_text("# Results\n\n## Other\n\nkeep me\n\n## Reproduction\n\nstale\n\n"
+                    "## Later\n\nalso keep\n")
+    out = tmp_path / "out"
+    assert main(_args(data, weights, out, "--docs", str(docs))) == 0
+
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["format"] == "imagine-reproduce/1" and doc["quick"] is True
+    lid = doc["planning"]["lidar"]
+    assert len(lid["scenes"]) == 3 and lid["scenes_computed"] == 3
+    assert [s["bucket"] for s in lid["scenes"]] == ["easy", "medium", "hard"]
+    diffs = [s["difficulty"] for s in lid["scenes"]]
+    assert diffs == sorted(diffs)
+    assert all(s["gt_source"] == "target_world" for s in lid["scenes"])
+    assert doc["lambda"]["chosen"] in (0.5, 1.0, 2.0, 4.0, 8.0)
+    assert doc["lambda"]["source"].startswith("search")
+    assert doc["stereo"]["available"] is False
+    scores = doc["inpainting"]["lidar"]
+    assert set(scores) == {"voxel", "world"}
+    assert set(scores["voxel"]["methods"]) == {"ours", "nearest", "majority", "free"}
+    assert scores["voxel"]["pairs"] == 4
+
+    # Per-scene records: 5 trials per mode and column; the GT belief never replans; the
+    # summaries in results.json are the method's statistics of those records.
+    records = _scene_records(out)
+    assert len(records) == 3
+    for name, rec in records.items():
+        key = name[:-5]
+        for mode in ("fixed", "random"):
+            assert set(rec[mode]) == set(COLUMNS)
+            assert all(len(rec[mode][c]["moves"]) == 5 for c in COLUMNS)
+            assert not any(rec[mode]["GT"]["replans"])
+            for c in COLUMNS:
+                s = summarize(records_to_results(rec[mode][c])).to_dict()
+                assert lid["per_scene"][key][mode][c] == s
+    agg = lid["overall"]["fixed"]
+    assert agg["scenes"] == 3 and agg["columns"]["GT"]["replans"]["mean"] in (0.0, None)
+    assert len(lid["targets"]) == 4
+
+    text = docs.read_text()
+    assert "keep me" in text and "also keep" in text and "stale" not in text
+    assert text.count("## Reproduction") == 1
+    assert "### Targets" in text and "Quick run" in text
+    assert (out / "reproduction.md").read_text() in text
+    for fig in ("reproduction_fig4.png", "reproduction_fig5.png"):
+        assert (docs.parent / "img" / fig).stat().st_size > 0
+        assert f"img/{fig}" in text
+
+    # A rerun with the same settings reads every scene and network output from the cache.
+    first = (out / "reproduction.md").read_text()
+    assert main(_args(data, weights, out, "--no-docs")) == 0
+    again = json.loads((out / "results.json").read_text())
+    assert again["planning"]["lidar"]["scenes_computed"] == 0
+    assert again["inference_computed"] == 0
+    assert again["planning"]["lidar"]["overall"] == lid["overall"]
+    assert _scene_records(out) == records
+
+    def numbers(text: str) -> str:  # the report from the aggregates to the timings
+        return text.split("### Planning: aggregate")[1].split("### Timing")[0]
+
+    assert numbers((out / "reproduction.md").read_text()) == numbers(first)
+
+    # Two worker processes give exactly the same trials and outcomes (the network outputs and
+    # the lambda search are copied over, so only the scenes are simulated again).
+    out2 = tmp_path / "out2"
+    shutil.copytree(out / "cache", out2 / "cache")
+    for name in ("lambda_search.json", "inpainting_lidar.json"):
+        shutil.copy(out / name, out2 / name)
+    assert main(_args(data, weights, out2, "--no-docs", "--jobs", "2")) == 0
+    assert json.loads((out2 / "results.json").read_text())["planning"]["lidar"][
+        "scenes_computed"] == 3
+    assert _scene_records(out2) == records
+
+
+def test_reproduce_reports_bad_input(tiny: tuple[Path, Path], tmp_path: Path,
+                                     capsys: pytest.CaptureFixture) -> None:
+    data, weights = tiny
+    rc = main(_args(data, tmp_path / "missing.pt", tmp_path / "o", "--no-docs"))
+    assert rc == 2 and "missing.pt" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    (empty / "00").mkdir(parents=True)
+    rc = main(_args(empty, weights, tmp_path / "o", "--no-docs"))
+    assert rc == 2 and "test sequence 10" in capsys.readouterr().err
+    rc = main(_args(data, weights, tmp_path / "o", "--no-docs", "--lambdas", "-1"))
+    assert rc == 2 and "lambda" in capsys.readouterr().err
