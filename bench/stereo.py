@@ -5,6 +5,8 @@
 Models run with random weights (timing does not depend on the values). The image pair is a
 procedural texture with a ground-plane-like disparity field, so SGBM does realistic work.
 Targets: SGBM <= 300 ms on 2 cores; DeepLabv3+ and PSMNet are reported without a target.
+The last stereo row is the whole stereo -> BEV path of ``perception.pipeline.stereo_to_bev``
+(SGBM with the default config, the shipped segmenter, disparity -> points, BEV + hull).
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from perception.io import Calib  # noqa: E402
+from perception.pipeline import stereo_to_bev  # noqa: E402
 from perception.segmentation.deeplab import build_deeplabv3plus, segment  # noqa: E402
+from perception.segmentation.segmenter import Segmenter  # noqa: E402
 from perception.stereo.points import disparity_to_points  # noqa: E402
 from perception.stereo.psmnet import PSMNet, psmnet_disparity  # noqa: E402
 from perception.stereo.sgbm import SgbmConfig, sgbm_disparity, sgbm_raw  # noqa: E402
@@ -102,6 +106,24 @@ def main() -> int:
     r101 = build_deeplabv3plus("resnet101", 19, 16).to(dev).eval()
     med, best = timed(lambda: segment(r101, left), 1)
     rows.append(("DeepLabv3+ ResNet-101 OS16", f"{med:.0f}", f"{best:.0f}", "1 run"))
+
+    # The full stereo -> BEV path as the service runs it: SGBM, the default segmenter,
+    # disparity -> points, camera filter + binning + hull (perception.pipeline).
+    try:
+        seg = Segmenter.default(args.device)
+        seg_note = f"weights/segmenter.pt, input scale {seg.input_scale:g}"
+    except FileNotFoundError:
+        torch.manual_seed(0)
+        seg = Segmenter(build_deeplabv3plus("mobilenet", 20, 16).to(dev), input_scale=0.25)
+        seg_note = "weights/segmenter.pt missing: random weights, input scale 0.25"
+    med, best = timed(lambda: seg(left), args.runs)
+    rows.append(("default segmenter (DeepLabv3+ MobileNetV2)", f"{med:.0f}", f"{best:.0f}",
+                 seg_note))
+    med, best = timed(lambda: stereo_to_bev(left, right, c, disparity=cfg, labels=seg),
+                      args.runs)
+    n_cells = int(stereo_to_bev(left, right, c, disparity=cfg, labels=seg).observed.sum())
+    rows.append(("stereo -> BEV pipeline (SGBM + segmenter + points + BEV)", f"{med:.0f}",
+                 f"{best:.0f}", f"perception.pipeline.stereo_to_bev, {n_cells} cells observed"))
 
     if not args.skip_psmnet:
         net = PSMNet(192, align_corners=True).to(dev).eval()

@@ -16,7 +16,8 @@ from planning.simulate import SimConfig
 __all__ = ["register", "run_reproduce"]
 
 # Options whose default --quick changes (the dest names of ReproConfig fields).
-_QUICK_FIELDS = ("scenes", "trials", "train_scenes", "train_trials", "eval_pairs", "boot")
+_QUICK_FIELDS = ("scenes", "trials", "train_scenes", "train_trials", "eval_pairs", "boot",
+                 "stereo")
 
 
 def _lambdas(text: str) -> tuple[float, ...]:
@@ -60,6 +61,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="Write only into --out, leave --docs alone.")
     p.add_argument("--sk-root", metavar="ROOT",
                    help="SemanticKITTI root (sequences/XX/image_2, image_3), for the stereo study.")
+    p.add_argument("--stereo", action=argparse.BooleanOptionalAction, default=None,
+                   help="Run the stereo study (needs --sk-root; default on, off with --quick).")
+    p.add_argument("--stereo-labels", choices=("segmenter", "oracle"), default="segmenter",
+                   help="Per-pixel labels of the stereo study: the default segmenter "
+                   "(weights/segmenter.pt or --seg-weights; default) or the data set's "
+                   "semantic_2 ground truth (oracle, an upper bound).")
+    p.add_argument("--seg-weights", metavar="FILE",
+                   help="Segmenter weights for the stereo study (default weights/segmenter.pt).")
     p.add_argument("--quick", action="store_true",
                    help="Reduced study for a smoke test: 3 scenes x 5 trials, 2 training scenes "
                    "x 3 trials for lambda, 8 pairs scored, no stereo (explicit options win).")
@@ -115,6 +124,8 @@ def run_reproduce(args: argparse.Namespace) -> int:
         weights=Path(args.weights),
         docs=None if args.no_docs else Path(args.docs),
         sk_root=Path(args.sk_root) if args.sk_root else None,
+        stereo_labels=args.stereo_labels,
+        seg_weights=Path(args.seg_weights) if args.seg_weights else None,
         jobs=args.jobs,
         seed=args.seed,
         lambdas=tuple(args.lambdas),

@@ -77,7 +77,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--save-every", type=_positive_int, default=100,
                    help="checkpoint interval in iterations (default 100)")
     p.add_argument("--resume", action="store_true",
-                   help="continue RUN/latest.pth (same settings and frames required)")
+                   help="continue RUN/latest.pth on the frames listed in RUN/data.json (the "
+                   "same settings are required; --iters/--epochs may change)")
     p.add_argument("--seed", type=int, default=0, help="seed of init, crops, flips, jitter")
     p.add_argument("--threads", type=_positive_int, default=None,
                    help="torch CPU threads (default: torch's)")
@@ -113,10 +114,14 @@ def run_train_seg(args: argparse.Namespace) -> int:
     if ckpt.is_file() and not args.resume:
         raise CliError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
     if args.resume and data_json.is_file():
+        # A run trains on the frames it started with, even if more have appeared since.
         before = json.loads(data_json.read_text())["frames"]
-        if before != frames:
-            raise CliError(f"--resume: {data_json} lists {len(before)} frames, --data now gives "
-                           f"{len(frames)}; resume needs the same frames")
+        by_name = dict(zip(frames, pairs, strict=True))
+        lost = [f for f in before if f not in by_name]
+        if lost:
+            raise CliError(f"--resume: frame {lost[0]} of {data_json} is missing from --data "
+                           f"({len(lost)} missing)")
+        frames, pairs = before, [by_name[f] for f in before]
     iters = args.iters or args.epochs * math.ceil(len(pairs) / args.batch_size)
     cfg = TrainConfig(
         out=args.out, iters=iters, batch_size=args.batch_size, crop=args.size,

@@ -200,9 +200,11 @@ class _BlockFiller:
         self.layers.ground[sel] = TERRAIN
         cb = self.cfg.wood_crown_base_m
         self._scatter(sel, density, lambda xy: self._tree_at(xy, rng.uniform(0.8, 1.3), cb))
-        # Thickets: woods are mostly undergrowth and low branches below the BEV ceiling.
+        # Thickets: woods are mostly undergrowth and low branches below the BEV ceiling, and
+        # densest at their edge along the street.
         self._scatter(sel, self.cfg.undergrowth_density,
                       lambda xy: self._bush(xy, rng.uniform(1.3, 2.2)))  # fmt: skip
+        self._edge_belt(sel)
 
     def park(self, sel: tuple[np.ndarray, np.ndarray]) -> None:
         self.layers.ground[sel] = TERRAIN
@@ -211,10 +213,10 @@ class _BlockFiller:
         self._edge_belt(sel)
 
     def _edge_belt(self, sel: tuple[np.ndarray, np.ndarray], depth_m: float = 4.0) -> None:
-        """Shrubbery along the street edge of open land (parks, fields): a belt ``depth_m``
-        deep, ``cfg.park_edge_shrub_density`` bushes per 100 m^2."""
+        """Shrubbery along the street edge of woods, parks and fields: a belt ``depth_m``
+        deep, ``cfg.edge_shrub_density`` bushes per 100 m^2."""
         edge = self.block_depth[sel] < depth_m
-        self._scatter((sel[0][edge], sel[1][edge]), self.cfg.park_edge_shrub_density,
+        self._scatter((sel[0][edge], sel[1][edge]), self.cfg.edge_shrub_density,
                       lambda xy: self._bush(xy, 1.3))  # fmt: skip
 
     def _bush(self, xy: np.ndarray, scale: float = 1.0) -> bool:

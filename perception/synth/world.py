@@ -115,9 +115,9 @@ class WorldConfig:
     bush_height_m: tuple[float, float] = (0.9, 2.4)
     hedge_height_m: tuple[float, float] = (1.2, 2.8)  # many hedges hide what lies behind
     hedge_thickness_m: tuple[float, float] = (0.7, 1.5)
-    park_edge_shrub_density: float = 8.0  # bushes / 100 m^2 along parks' and fields' street edge
+    edge_shrub_density: float = 20.0  # bushes / 100 m^2 along woods', parks', fields' street edge
     field_shrub_density: float = 1.5  # bushes per 100 m^2 of open back land (fields)
-    undergrowth_density: float = 8.0  # bushes per 100 m^2 in woods
+    undergrowth_density: float = 12.0  # bushes per 100 m^2 in woods
     front_shrub_density: float = 12.0  # bushes per 100 m^2 of front garden
     side_hedge_share: float = 0.6  # side / back lot lines that are hedges, not fences
     hedge_prob: float = 0.7  # front line of a parcel is a hedge
@@ -170,7 +170,7 @@ PRESETS: dict[str, WorldConfig] = {
         driveway_car_prob=0.2, truck_share=0.08, bicycle_rate=0.02, person_rate=0.02,
         pole_spacing_m=(18.0, 30.0), sign_prob=0.9, crown_base_m=(2.0, 4.0),
         bush_radius_m=(0.5, 1.4), bush_height_m=(0.7, 1.8), hedge_height_m=(0.9, 2.0),
-        hedge_thickness_m=(0.6, 1.2), park_edge_shrub_density=2.0, field_shrub_density=0.3,
+        hedge_thickness_m=(0.6, 1.2), edge_shrub_density=2.0, field_shrub_density=0.3,
     ),  # fmt: skip
     # Between the two: row houses and small apartment blocks with front gardens, fences and
     # street trees, a regular but not rigid grid.
@@ -179,18 +179,18 @@ PRESETS: dict[str, WorldConfig] = {
         curve_prob=0.2, curve_frac=0.1, culdesac_prob=0.1, lane_width_m=(2.9, 3.3),
         four_lane_prob=0.08, parking_prob=0.45, sidewalk_prob=0.95, sidewalk_width_m=(1.8, 3.0),
         verge_prob=0.35, verge_width_m=(1.0, 2.5), corner_radius_m=5.0, curb_height_m=0.14,
-        parcel_width_m=(12.0, 24.0), setback_m=(2.0, 6.0), building_depth_m=(10.0, 16.0),
+        parcel_width_m=(12.0, 24.0), setback_m=(1.5, 5.0), building_depth_m=(10.0, 16.0),
         building_width_frac=(0.7, 1.0), building_height_m=(6.0, 16.0), building_prob=0.85,
         attached_prob=0.45, park_prob=0.06, wood_prob=0.03, lot_prob=0.06,
-        paved_yard_prob=0.15, yard_tree_density=0.5, bush_density=0.4,
+        paved_yard_prob=0.15, yard_tree_density=0.6, bush_density=1.0,
         street_tree_prob=0.6, street_tree_spacing_m=(7.0, 12.0), conifer_prob=0.1,
-        hedge_prob=0.35, front_fence_prob=0.35, side_fence_prob=0.6, parked_car_rate=0.6,
-        undergrowth_density=2.0, side_hedge_share=0.3, front_shrub_density=1.5,
+        hedge_prob=0.45, front_fence_prob=0.35, side_fence_prob=0.6, parked_car_rate=0.6,
+        undergrowth_density=4.0, side_hedge_share=0.4, front_shrub_density=4.0,
         parcel_depth_m=38.0, backland_wood_prob=0.3, backland_building_prob=0.2,
         passage_prob=0.12,
         driveway_car_prob=0.4, truck_share=0.05, bicycle_rate=0.015, person_rate=0.01,
         pole_spacing_m=(20.0, 35.0), sign_prob=0.7, hedge_height_m=(1.0, 2.4),
-        park_edge_shrub_density=5.0, field_shrub_density=0.8,
+        edge_shrub_density=8.0, field_shrub_density=0.8,
     ),  # fmt: skip
 }
 

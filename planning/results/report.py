@@ -25,6 +25,7 @@ __all__ = [
     "FIG4",
     "FIG5",
     "FIG4_COLUMNS",
+    "FIG4_COLUMNS_STEREO",
     "FIG5_COLUMNS",
     "obstacle_rgb",
     "figure4_rows",
@@ -39,6 +40,7 @@ HEADING = "## Reproduction"
 FIG4 = "reproduction_fig4.png"
 FIG5 = "reproduction_fig5.png"
 FIG4_COLUMNS = ("lidar input", "inpainted", "ground truth")
+FIG4_COLUMNS_STEREO = ("lidar input", "inpainted", "stereo input", "inpainted", "ground truth")
 FIG5_COLUMNS = (BASELINE, OURS, PROBABILISTIC, GT)
 _MODE_TITLE = {"fixed": "fixed start", "random": "random start", "both": "both start modes"}
 
@@ -58,15 +60,24 @@ def obstacle_rgb(classes: np.ndarray) -> np.ndarray:
 
 
 def figure4_rows(
-    classes: np.ndarray, mask: np.ndarray, inpainted: np.ndarray, gt: np.ndarray
+    classes: np.ndarray,
+    mask: np.ndarray,
+    inpainted: np.ndarray,
+    gt: np.ndarray,
+    stereo: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> list[list[np.ndarray]]:
-    """One scene of Figure 4: a semantic row (input with its mask white, inpainted, GT) and an
-    obstacle row of the same maps."""
-    maps = (classes, inpainted, gt)
-    return [
-        [render_bev(classes, mask), render_bev(inpainted), render_bev(gt)],
-        [obstacle_rgb(m) for m in maps],
-    ]
+    """One scene of Figure 4: a semantic row (lidar input with its mask white, inpainted,
+    [stereo input, inpainted,] GT) and an obstacle row of the same maps. ``stereo``: the
+    stereo input's (classes, mask, inpainted)."""
+    sem = [render_bev(classes, mask), render_bev(inpainted)]
+    maps = [classes, inpainted]
+    if stereo is not None:
+        s_cls, s_mask, s_done = stereo
+        sem += [render_bev(s_cls, s_mask), render_bev(s_done)]
+        maps += [s_cls, s_done]
+    sem.append(render_bev(gt))
+    maps.append(gt)
+    return [sem, [obstacle_rgb(m) for m in maps]]
 
 
 def _result(drive: Mapping) -> TrialResult:
@@ -180,6 +191,31 @@ def _bucket_table(buckets: Mapping) -> list[str]:
     return lines + [""]
 
 
+def _planning_md(p: Mapping, title: str, targets_title: str) -> list[str]:
+    """Aggregate tables, cuts, buckets and targets of one planning study."""
+    lines = [
+        title,
+        "",
+        "mean over scenes of each scene's mean over the trials that reached the goal on every "
+        "column (paired), [95% bootstrap CI over scenes]; success and replans (no path found) "
+        "pooled over all trials.",
+        "",
+    ]
+    for mode in ("fixed", "random"):
+        lines += _aggregate_table(p["overall"][mode], mode)
+    lines += ["Relative to the baseline (`input`), paired, [95% CI]:", "",
+              *_cuts_table(p["overall"]),
+              "By difficulty bucket, path steps / replans (paired means):", "",
+              *_bucket_table(p["buckets"])]
+    lines += [targets_title, "", "| target (inpainted vs baseline) | fixed start | random start "
+              "| |", "|---|---:|---:|---|"]
+    for row in p["targets"]:
+        v = row["values"]
+        lines.append(f"| {row['target']} | {_value(v.get('fixed'))} | {_value(v.get('random'))} "
+                     f"| {_met(row['met'])} |")
+    return lines + ["", "A target is met when it holds for both start modes.", ""]
+
+
 def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
     """The ``## Reproduction`` section from a results document (``reproduce``'s return)."""
     s = doc["settings"]
@@ -224,8 +260,18 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
     if "world" in scores:
         lines += ["Against the complete world truth (`target_world`):", "",
                   results_markdown(scores["world"])]
-    lines += [f"Stereo input: {doc['stereo']['reason']}.", ""]
+    else:
+        lines += [f"Stereo input: {doc['stereo']['reason']}.", ""]
 
+    stereo_scores = doc["inpainting"].get("stereo")
+    if stereo_scores is not None:
+        lines += ["### Inpainting (stereo input)", "",
+                  f"Stereo input: {doc['stereo']['reason']}; {doc['stereo']['pairs']} test "
+                  "pairs (targets as for the lidar input).", "",
+                  results_markdown(stereo_scores["voxel"])]
+        if "world" in stereo_scores:
+            lines += ["Against the complete world truth (`target_world`):", "",
+                      results_markdown(stereo_scores["world"])]
     sc = lid["scenes"]
     lines += [
         "### Planning: scenes",
@@ -244,29 +290,19 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
         d = [x["difficulty"] for x in members]
         lines.append(f"| {b} | {len(members)} | {min(d):.3f} - {max(d):.3f} | "
                      f"{key.replace('_', '/')} |")
-    lines += [
-        "",
-        f"### Planning: aggregate over {len(sc)} scenes",
-        "",
-        "mean over scenes of each scene's mean over the trials that reached the goal on every "
-        "column (paired), [95% bootstrap CI over scenes]; success and replans (no path found) "
-        "pooled over all trials.",
-        "",
-    ]
-    for mode in ("fixed", "random"):
-        lines += _aggregate_table(lid["overall"][mode], mode)
-    lines += ["Relative to the baseline (`input`), paired, [95% CI]:", "",
-              *_cuts_table(lid["overall"]),
-              "By difficulty bucket, path steps / replans (paired means):", "",
-              *_bucket_table(lid["buckets"])]
-
-    lines += ["### Targets", "", "| target (inpainted vs baseline) | fixed start | random start "
-              "| |", "|---|---:|---:|---|"]
-    for row in lid["targets"]:
-        v = row["values"]
-        lines.append(f"| {row['target']} | {_value(v.get('fixed'))} | {_value(v.get('random'))} "
-                     f"| {_met(row['met'])} |")
-    lines += ["", "A target is met when it holds for both start modes.", ""]
+    lines += [""]
+    lines += _planning_md(lid, f"### Planning: aggregate over {len(sc)} scenes", "### Targets")
+    if "stereo" in doc["planning"]:
+        st = doc["planning"]["stereo"]
+        lines += [
+            "### Planning with stereo input",
+            "",
+            f"The same study on the stereo BEVs of the same scenes ({len(st['scenes'])} of "
+            f"{len(sc)} have a stereo pair; buckets as for the lidar input); `input` is now the "
+            "stereo BEV with unknown = free, `inpainted` its completion; GT as above.",
+            "",
+        ]
+        lines += _planning_md(st, "#### Stereo: aggregate", "#### Stereo: targets")
 
     lines += ["### Per-scene tables (the method's Table 1)", "",
               "Each column over its own trials, as the method reports: mean (std) over the trials "
@@ -307,13 +343,15 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
     figs = doc["figures"]
     lines += ["### Figures", ""]
     if "fig4" in figs:
+        cols = ("lidar input (white: inpaint mask) | inpainted | stereo input | inpainted | "
+                "ground truth the robot drives over" if figs.get("fig4_stereo") else
+                "lidar input (white: inpaint mask) | inpainted | ground truth the robot drives "
+                "over (stereo columns: " + doc["stereo"]["reason"] + ")")
         lines += [
             f"![Figure 4]({img_prefix}/{figs['fig4']})",
             "",
-            "Figure 4 layout: columns lidar input (white: inpaint mask) | inpainted | ground "
-            "truth the robot drives over (stereo columns: " + doc["stereo"]["reason"] + "); "
-            "rows per scene (easy, "
-            "medium, hard): semantic, then obstacles (dark obstacle, white free, grey unknown).",
+            f"Figure 4 layout: columns {cols}; rows per scene (easy, medium, hard): semantic, "
+            "then obstacles (dark obstacle, white free, grey unknown).",
             "",
         ]
     if "fig5" in figs:

@@ -11,7 +11,9 @@ Output folder (``--out``)::
     inpainting_lidar.json           inpainting scores (cached)
     lambda_search.json              the probabilistic fill's lambda search (cached)
     scenes/lidar/XX_NNNNNN.json     one scene's trials and per-trial records (cached)
-    cache/inpaint/VERSION/lidar/XX/NNNNNN.npz   the network's output per frame (cached)
+    cache/inpaint/VERSION/KIND/XX/NNNNNN.npz    the network's output per frame (cached)
+    stereo_pairs/XX/NNNNNN.npz      stereo BEV pairs (--sk-root; cached)
+    inpainting_stereo.json, scenes/stereo/...   the same for the stereo input
 
 Every cached file records a key of the settings it depends on and is recomputed when the key
 differs, so a rerun with the same settings skips finished work and a changed setting redoes
@@ -22,7 +24,6 @@ by itself, so the results do not depend on ``jobs``.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import multiprocessing
 import os
@@ -55,6 +56,7 @@ from planning.results.scenes import (
     showcase,
 )
 from planning.results.stats import Targets, aggregate, check_targets, combine_modes
+from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
 from planning.results.study import (
     BASELINE,
     COLUMNS,
@@ -102,6 +104,8 @@ class ReproConfig:
     eval_pairs: int = 0  # test pairs scored for inpainting (0: all)
     boot: int = 2000  # bootstrap resamples
     stereo: bool = True
+    stereo_labels: str = "segmenter"  # "segmenter" or "oracle" (the semantic_2 ground truth)
+    seg_weights: Path | None = None  # None: weights/segmenter.pt
     quick: bool = False
     progress: bool = True
     command: str = ""
@@ -120,6 +124,9 @@ class ReproConfig:
             ProbConfig(lam, self.p_block)
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
+        if self.stereo_labels not in ("segmenter", "oracle"):
+            raise ValueError(
+                f"stereo labels must be 'segmenter' or 'oracle', got {self.stereo_labels!r}")
 
     @classmethod
     def quick_defaults(cls) -> dict[str, Any]:
@@ -392,25 +399,68 @@ def _aggregates(cfg: ReproConfig, docs: dict[str, dict], buckets: dict[str, str]
     return {"overall": overall, "buckets": per_bucket, "targets": targets}
 
 
-def _stereo_status(cfg: ReproConfig) -> str:
-    """Why the stereo study does not run (it is not wired in this build)."""
+def _planning_doc(
+    selected: list[Frame], buckets: dict[str, str], docs: dict[str, dict], computed: int,
+    aggregates: dict,
+) -> dict:
+    return {
+        "scenes": [{**f.to_dict(), "bucket": buckets[f.key],
+                    "gt_source": docs[f.key]["gt_source"]} for f in selected],
+        "scenes_computed": computed,
+        "showcase": {b: f.key for b, f in showcase(selected).items()},
+        "per_scene": {k: {m: {c: s.to_dict() for c, s in per.items()}
+                          for m, per in _summaries(d).items()}
+                      for k, d in docs.items()},
+        **aggregates,
+    }
+
+
+def _stereo_study(
+    cfg: ReproConfig, test: list[Frame], selected: list[Frame], buckets: dict[str, str],
+    cache: InpaintCache, lam: float,
+) -> tuple[dict, dict | None, dict | None, dict[str, Frame]]:
+    """-> (stereo status, inpainting scores, planning document, stereo frames by key); the
+    last three empty when stereo does not run. Planning uses the frames the lidar study chose
+    (same scenes, same buckets), as far as they have a stereo pair."""
     if not cfg.stereo:
-        return "skipped (--quick or --no-stereo)"
-    if importlib.util.find_spec("perception.pipeline") is None:
-        return ("not available: the stereo pipeline (perception.pipeline: SGBM + default "
-                "segmenter to a BEV map) is not part of this build")
-    if cfg.sk_root is None:
-        return "not available: no --sk-root given (the SemanticKITTI root with image_2/image_3)"
-    return ("not available: the stereo pipeline exists but is not wired into reproduce yet "
-            "(planned: stereo_to_points + points_to_bev_map on image_2/image_3 of sequence 10)")
+        return {"available": False, "reason": "skipped (--quick or --no-stereo)"}, None, None, {}
+    src = None if cfg.sk_root is None else StereoSource(
+        Path(cfg.sk_root), cfg.stereo_labels,  # type: ignore[arg-type]
+        None if cfg.seg_weights is None else Path(cfg.seg_weights))
+    reason = stereo_unavailable(src)
+    if reason is not None or src is None:
+        return {"available": False, "reason": reason}, None, None, {}
+    frames, skipped = build_stereo_pairs(src, test, cfg.out / "stereo_pairs", cfg.progress)
+    if not frames:
+        first = skipped[0] if skipped else "none"
+        return ({"available": False, "reason": f"not available: no test frame has a stereo "
+                 f"pair (first: {first})"}, None, None, {})
+    scores = _inpainting_scores(cfg, frames, cache, "stereo")
+    by_key = {f.key: f for f in frames}
+    chosen = [by_key[f.key] for f in selected if f.key in by_key]
+    docs, computed = _planning(cfg, "stereo", chosen, cache, lam)
+    plan = _planning_doc(chosen, buckets, docs, computed, _aggregates(cfg, docs, buckets))
+    plan["showcase"] = {b: f.key for b, f in showcase(selected).items() if f.key in by_key}
+    status = {
+        "available": True,
+        "reason": "SGBM disparity, labels from the "
+        + ("default segmenter" if cfg.stereo_labels == "segmenter"
+           else "ground-truth semantic_2 images (oracle)"),
+        "labels": cfg.stereo_labels,
+        "pairs": len(frames),
+        "skipped": skipped,
+    }
+    return status, scores, plan, by_key
 
 
 def _figures(
     cfg: ReproConfig, selected: list[Frame], docs: dict[str, dict], cache: InpaintCache,
-    lam: float, img_dir: Path,
+    lam: float, img_dir: Path, stereo: dict[str, Frame],
 ) -> dict[str, str]:
-    """Figure 4 and Figure 5 for the showcase scenes -> {figure: file name}."""
+    """Figure 4 and Figure 5 for the showcase scenes -> {figure: file name}. Figure 4 gets the
+    stereo columns when every showcase scene has a stereo pair."""
     shows = showcase(selected)
+    with_stereo = bool(stereo) and all(f.key in stereo for f in shows.values())
     prob = ProbConfig(lam, cfg.p_block)
     fig4_rows: list[list[np.ndarray]] = []
     fig5_rows: list[list[np.ndarray]] = []
@@ -418,13 +468,20 @@ def _figures(
         inp, mask, _ = load_pair(f.path, "voxel")
         gt_classes, _ = _plan_gt(f.path)
         done, p, _ = cache.get("lidar", f, inp, mask)
-        fig4_rows += report.figure4_rows(inp, mask, done, gt_classes)
+        extra = None
+        if with_stereo:
+            sf = stereo[f.key]
+            s_inp, s_mask, _ = load_pair(sf.path, "voxel")
+            extra = (s_inp, s_mask, cache.get("stereo", sf, s_inp, s_mask)[0])
+        fig4_rows += report.figure4_rows(inp, mask, done, gt_classes, extra)
         maps = build_maps(inp, mask, done, p, gt_classes, prob, cfg.plan_factor)
         fig5_rows.append(report.figure5_row(maps.beliefs, docs[f.key]["figure"]))
     out: dict[str, str] = {}
     if fig4_rows:
-        report.write_figure(img_dir / report.FIG4, fig4_rows, report.FIG4_COLUMNS)
+        cols = report.FIG4_COLUMNS_STEREO if with_stereo else report.FIG4_COLUMNS
+        report.write_figure(img_dir / report.FIG4, fig4_rows, cols)
         out["fig4"] = report.FIG4
+        out["fig4_stereo"] = with_stereo
     if fig5_rows:
         report.write_figure(img_dir / report.FIG5, fig5_rows, report.FIG5_COLUMNS)
         out["fig5"] = report.FIG5
@@ -480,13 +537,17 @@ def reproduce(cfg: ReproConfig) -> dict:
     timing["aggregates"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    stereo_status, stereo_scores, stereo_plan, stereo_frames = _stereo_study(
+        cfg, test, selected, buckets, cache, lam)
+    timing["stereo study"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
     img_dir = out / "img"
-    figures = _figures(cfg, selected, docs, cache, lam, img_dir)
+    figures = _figures(cfg, selected, docs, cache, lam, img_dir, stereo_frames)
     timing["figures"] = time.perf_counter() - t0
     timing["network inference (within the stages above)"] = cache.seconds
     timing["total"] = time.perf_counter() - t_start
 
-    shows = showcase(selected)
     gt_sources = sorted({d["gt_source"] for d in docs.values()})
     doc: dict[str, Any] = {
         "format": FORMAT,
@@ -502,30 +563,24 @@ def reproduce(cfg: ReproConfig) -> dict:
                           "cell_m": _cell_m(test[0].path) * cfg.plan_factor,
                           "factor": cfg.plan_factor},
         "inpainting": {"lidar": scores},
-        "stereo": {"available": False, "reason": _stereo_status(cfg)},
+        "stereo": stereo_status,
         "lambda": lam_doc,
-        "planning": {
-            "lidar": {
-                "scenes": [{**f.to_dict(), "bucket": buckets[f.key],
-                            "gt_source": docs[f.key]["gt_source"]} for f in selected],
-                "scenes_computed": computed,
-                "showcase": {b: f.key for b, f in shows.items()},
-                "per_scene": {k: {m: {c: s.to_dict() for c, s in per.items()}
-                                  for m, per in _summaries(d).items()}
-                              for k, d in docs.items()},
-                **aggregates,
-            }
-        },
+        "planning": {"lidar": _planning_doc(selected, buckets, docs, computed, aggregates)},
         "figures": figures,
         "inference_computed": cache.computed,
         "timing_s": {k: round(v, 2) for k, v in timing.items()},
     }
+    if stereo_scores is not None and stereo_plan is not None:
+        doc["inpainting"]["stereo"] = stereo_scores
+        doc["planning"]["stereo"] = stereo_plan
     atomic_write_json(out / "results.json", doc)
     text = report.section_markdown(doc, "img")
     atomic_write_text(out / "reproduction.md", text)
     if cfg.docs is not None:
         docs_img = Path(cfg.docs).parent / "img"
-        for name in figures.values():
+        for name in (report.FIG4, report.FIG5):
+            if name not in figures.values():
+                continue
             docs_img.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(img_dir / name, docs_img / f".{name}.tmp")
             os.replace(docs_img / f".{name}.tmp", docs_img / name)

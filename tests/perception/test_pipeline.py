@@ -56,9 +56,12 @@ def test_stereo_pair_to_bev_sees_the_plane_and_the_wall(scene_frame):
     assert x.min() > 8.0 and x.max() < 36.0
     assert np.all(np.abs(y) <= x * (CAM.width / 2) / CAM.fx + 1.0)
     assert set(np.unique(bev.classes[observed])) <= {9, 13}
-    # The wall front is seen as building in the cells at x ~ 22 m, |y| < 3 m.
-    r0, c0 = DEFAULT_GRID.xy_to_cell(np.array(WALL_X + 0.1), np.array(0.0))
-    assert (bev.classes[int(r0) - 10:int(r0) + 10, int(c0) - 2:int(c0) + 2] == 13).sum() > 10
+    # The wall front is seen as building in the cells at x ~ 22 m (within the ~0.5 m depth
+    # error of SGBM at that range), |y| < 3 m: a line of building cells across ~30 rows.
+    r0, c0 = (int(v) for v in DEFAULT_GRID.xy_to_cell(np.array(WALL_X), np.array(0.0)))
+    wall = bev.classes[r0 - 14:r0 + 14, c0 - 4:c0 + 2] == 13
+    assert wall.any(axis=1).mean() > 0.9
+    assert (bev.classes == 13).sum() <= wall.sum() + 5
     # The wall hides the road right behind it.
     behind = (x > WALL_X + 3.0) & (np.abs(y) < 1.0)
     assert not behind.any()

@@ -4,19 +4,23 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from perception.atomic import atomic_save_npz
+from perception.grid import GridSpec
 from perception.inpainting.checkpoint import save_export
 from perception.inpainting.config import InpaintConfig
 from perception.inpainting.model import InpaintNet
+from perception.io import Calib, write_calib, write_image
 from planning.demo import make_demo
 from planning.evaluate import summarize
 from planning.results.report import replace_section, update_section
 from planning.results.scenes import Frame, assign_buckets, difficulty, select_scenes, showcase
 from planning.results.stats import aggregate, check_targets, combine_modes, scene_means
+from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
 from planning.results.study import COLUMNS, records_to_results
 from service.cli import main
 
@@ -150,6 +154,31 @@ def test_replace_section_touches_only_its_own_section(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- end to end
 
 
+GRID = GridSpec(0.0, 12.8, -6.4, 6.4, 0.2)  # 64 x 64 cells
+WALL_DISPARITY = 47  # px: a wall 700 * 0.54 / 47 = 8.04 m ahead
+
+
+def _write_stereo(root: Path, seq: str, frames: list[str]) -> None:
+    """A rectified pair of a textured wall facing the camera (constant disparity), labelled
+    building in ``semantic_2``, and a KITTI-like calibration (f = 700 px, baseline 0.54 m)."""
+    rng = np.random.default_rng(0)
+    h, w, d = 96, 320, WALL_DISPARITY
+    left = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+    right = np.zeros_like(left)
+    right[:, : w - d] = left[:, d:]  # left pixel x appears at x - d on the right
+    p2 = np.array([[700.0, 0, 160, 0], [0, 700, 48, 0], [0, 0, 1, 0]])
+    p3 = p2.copy()
+    p3[0, 3] = -700 * 0.54
+    tr = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0]])  # velodyne -> camera axes
+    folder = root / "sequences" / seq
+    write_calib(folder / "calib.txt", Calib(p2, p3, p2, p3, tr))
+    for f in frames:
+        write_image(folder / "image_2" / f"{f}.png", left)
+        write_image(folder / "image_3" / f"{f}.png", right)
+        (folder / "semantic_2").mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(folder / "semantic_2" / f"{f}.png"), np.full((h, w), 50, np.uint16))
+
+
 def _write_pairs(root: Path, seq: str, n: int) -> None:
     """Tiny pairs from the demo street at 64 x 64, its camera wedge varied per frame (so the
     difficulty varies) and every other frame mirrored."""
@@ -160,7 +189,7 @@ def _write_pairs(root: Path, seq: str, n: int) -> None:
             arrays = [a[::-1].copy() for a in arrays]
         inp, mask, gt = arrays
         voxel = np.where(mask | (inp > 0), gt, 0).astype(np.uint8)
-        meta = {"sequence": seq, "frame": 5 * i, "grid": {"resolution": 0.2}}
+        meta = {"sequence": seq, "frame": 5 * i, "grid": GRID.to_dict()}
         atomic_save_npz(root / seq / f"{5 * i:06d}.npz", input=inp, mask=mask, target=voxel,
                         target_world=gt, meta=np.array(json.dumps(meta)))
 
@@ -175,6 +204,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     cfg = InpaintConfig(width=4)
     weights = root / "w.pt"
     save_export(weights, InpaintNet(cfg), cfg, {"pool_factor": 2})
+    _write_stereo(root / "sk", "10", [f"{5 * i:06d}" for i in range(4)])
     return data, weights
 
 
@@ -195,7 +225,9 @@ def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> 
     docs.write_text("# Results\n\n## Other\n\nkeep me\n\n## Reproduction\n\nstale\n\n"
                     "## Later\n\nalso keep\n")
     out = tmp_path / "out"
-    assert main(_args(data, weights, out, "--docs", str(docs))) == 0
+    sk = data.parent / "sk"
+    stereo = ["--sk-root", str(sk), "--stereo", "--stereo-labels", "oracle"]
+    assert main(_args(data, weights, out, "--docs", str(docs), *stereo)) == 0
 
     doc = json.loads((out / "results.json").read_text())
     assert doc["format"] == "imagine-reproduce/1" and doc["quick"] is True
@@ -207,7 +239,10 @@ def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> 
     assert all(s["gt_source"] == "target_world" for s in lid["scenes"])
     assert doc["lambda"]["chosen"] in (0.5, 1.0, 2.0, 4.0, 8.0)
     assert doc["lambda"]["source"].startswith("search")
-    assert doc["stereo"]["available"] is False
+    assert doc["stereo"]["available"] is True and doc["stereo"]["pairs"] == 4
+    assert len(doc["planning"]["stereo"]["scenes"]) == 3
+    assert set(doc["inpainting"]["stereo"]) == {"voxel", "world"}
+    assert doc["figures"]["fig4_stereo"] is True
     scores = doc["inpainting"]["lidar"]
     assert set(scores) == {"voxel", "world"}
     assert set(scores["voxel"]["methods"]) == {"ours", "nearest", "majority", "free"}
@@ -234,6 +269,7 @@ def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> 
     assert "keep me" in text and "also keep" in text and "stale" not in text
     assert text.count("## Reproduction") == 1
     assert "### Targets" in text and "Quick run" in text
+    assert "### Planning with stereo input" in text and "### Inpainting (stereo input)" in text
     assert (out / "reproduction.md").read_text() in text
     for fig in ("reproduction_fig4.png", "reproduction_fig5.png"):
         assert (docs.parent / "img" / fig).stat().st_size > 0
@@ -241,7 +277,7 @@ def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> 
 
     # A rerun with the same settings reads every scene and network output from the cache.
     first = (out / "reproduction.md").read_text()
-    assert main(_args(data, weights, out, "--no-docs")) == 0
+    assert main(_args(data, weights, out, "--no-docs", *stereo)) == 0
     again = json.loads((out / "results.json").read_text())
     assert again["planning"]["lidar"]["scenes_computed"] == 0
     assert again["inference_computed"] == 0
@@ -276,3 +312,30 @@ def test_reproduce_reports_bad_input(tiny: tuple[Path, Path], tmp_path: Path,
     assert rc == 2 and "test sequence 10" in capsys.readouterr().err
     rc = main(_args(data, weights, tmp_path / "o", "--no-docs", "--lambdas", "-1"))
     assert rc == 2 and "lambda" in capsys.readouterr().err
+
+
+def test_stereo_pairs_place_the_wall_at_its_depth(tiny: tuple[Path, Path], tmp_path: Path) -> None:
+    data, _ = tiny
+    sk = data.parent / "sk"
+    src = StereoSource(sk, labels="oracle")
+    assert stereo_unavailable(src) is None
+    assert "no --sk-root" in stereo_unavailable(None)
+    missing = StereoSource(sk, labels="segmenter", seg_weights=tmp_path / "seg.pt")
+    assert "seg.pt not found" in stereo_unavailable(missing)
+    frame = Frame(data / "10" / "000000.npz", "10", "000000", 0.5)
+    no_images = Frame(data / "10" / "000099.npz", "10", "000099", 0.5)
+    frames, skipped = build_stereo_pairs(src, [frame, no_images], tmp_path / "st", False)
+    assert [f.key for f in frames] == ["10_000000"] and "10_000099" in skipped[0]
+    with np.load(frames[0].path) as z:
+        inp, mask = z["input"], z["mask"]
+        with np.load(frame.path) as lidar:
+            assert np.array_equal(z["target_world"], lidar["target_world"])
+    rows, cols = np.nonzero(inp)
+    assert len(rows) > 10 and set(np.unique(inp[inp > 0])) == {13}  # building
+    x = (cols + 0.5) * 0.2
+    assert np.all(np.abs(x - 700 * 0.54 / WALL_DISPARITY) < 0.6)  # the wall's depth
+    assert rows.min() >= 20 and rows.max() <= 45  # y within the camera's view
+    assert frames[0].difficulty == difficulty(inp, mask)
+    stamp = frames[0].path.stat().st_mtime_ns
+    again, _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
+    assert again[0].path.stat().st_mtime_ns == stamp  # reused, not rebuilt

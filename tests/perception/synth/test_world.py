@@ -186,8 +186,13 @@ def test_drive_stays_on_the_road_and_moves_smoothly(preset: str, suburb: World,
     for dx in (-1.0, 2.6):
         for dy in (-0.9, 0.9):
             assert np.all(w.on_road(xy[:, 0] + c * dx - s * dy, xy[:, 1] + s * dx + c * dy))
-    # Right-hand traffic: the road centre line is to the car's left.
-    assert len(np.unique(np.round(xy / 20), axis=0)) > 30  # it goes places
+    # It goes places: in 3 km every street of the (300 m) network is driven. A fixed count of
+    # visited places depended on how many streets the seed's world happens to have (a world
+    # of one loop visits few), so the check is relative to the network.
+    pts, ids = w.network.centerline_points(2.0)
+    nearest = np.argmin(((xy[::10, None, :] - pts[None]) ** 2).sum(-1), axis=1)
+    streets = {i for i, e in enumerate(w.network.edges) if not e.stub}
+    assert len(streets) >= 4 and streets <= set(ids[nearest].tolist())
     again = w.drive(3000, 11, speed_mps=speed, dt=dt)
     np.testing.assert_array_equal(poses, again)
 

@@ -1,0 +1,145 @@
+"""Stereo input for the study: the test frames' stereo pairs through the shared pipeline
+(``perception.pipeline.stereo_to_bev``: SGBM disparity, per-pixel labels, the BEV rule) into
+BEV pairs like the lidar ones.
+
+Each stereo BEV is written as a pair file ``OUT/stereo_pairs/XX/NNNNNN.npz``: ``input`` and
+``mask`` from stereo, ``target`` / ``target_world`` / ``meta`` copied from the lidar pair of the
+same frame (same grid, same BEV rule), so the inpainting scores and the planning study run on
+them unchanged. Labels come from the default segmenter (``weights/segmenter.pt`` or the file
+given) or, with ``labels="oracle"``, from the data set's ``semantic_2`` ground truth (an upper
+bound on what segmentation can give). A file is rebuilt when its source key (label source and
+segmenter version) changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from tqdm import tqdm
+
+from perception.atomic import atomic_save_npz
+from perception.bev import BevConfig
+from perception.grid import GridSpec
+from perception.inpainting.data import pair_meta
+from planning.results.scenes import Frame, difficulty
+
+__all__ = ["StereoSource", "stereo_unavailable", "build_stereo_pairs"]
+
+LabelMode = Literal["segmenter", "oracle"]
+
+
+@dataclass(frozen=True)
+class StereoSource:
+    """Where the stereo study's images and labels come from."""
+
+    sk_root: Path  # SemanticKITTI root: sequences/XX/{image_2,image_3,calib.txt[,semantic_2]}
+    labels: LabelMode = "segmenter"
+    seg_weights: Path | None = None  # None: the shipped default segmenter
+
+
+def _seg_path(src: StereoSource) -> Path:
+    if src.seg_weights is not None:
+        return Path(src.seg_weights)
+    from perception.segmentation.segmenter import DEFAULT_SEGMENTER_WEIGHTS
+
+    return DEFAULT_SEGMENTER_WEIGHTS
+
+
+def stereo_unavailable(src: StereoSource | None) -> str | None:
+    """Why the stereo study cannot run (one line), or None when it can."""
+    if src is None:
+        return "not run: no --sk-root given (the SemanticKITTI root with image_2/image_3)"
+    try:
+        import perception.pipeline  # noqa: F401
+    except ImportError as exc:
+        return f"not available: the stereo pipeline does not import ({exc})"
+    if not (Path(src.sk_root) / "sequences").is_dir():
+        return f"not available: {src.sk_root}/sequences not found"
+    if src.labels == "segmenter" and not _seg_path(src).is_file():
+        return (f"not available: segmenter weights {_seg_path(src)} not found (train with "
+                "'imagine train-seg', or pass --seg-weights or --stereo-labels oracle)")
+    return None
+
+
+def _file_version(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+
+
+def build_stereo_pairs(
+    src: StereoSource, frames: list[Frame], out_dir: Path, progress: bool = True
+) -> tuple[list[Frame], list[str]]:
+    """Stereo pair files for ``frames`` (lidar pairs) under ``out_dir`` -> (stereo frames, with
+    their own difficulty, in the order given; frames skipped for want of images, as lines)."""
+    from perception.io import Sequence, read_image
+    from perception.pipeline import stereo_to_bev
+
+    labeller = None
+    if src.labels == "segmenter":
+        from perception.segmentation.segmenter import Segmenter
+
+        seg_file = _seg_path(src)
+        source_key = f"segmenter:{_file_version(seg_file)}"
+    elif src.labels == "oracle":
+        from perception.segmentation.evaluate import read_semantic
+
+        source_key = "oracle:semantic_2"
+    else:
+        raise ValueError(f"stereo labels must be 'segmenter' or 'oracle', got {src.labels!r}")
+    out: list[Frame] = []
+    skipped: list[str] = []
+    sequences: dict[str, Sequence] = {}
+    for f in tqdm(frames, desc="stereo BEV", unit="frame", disable=not progress):
+        dest = Path(out_dir) / f.sequence / f"{f.frame}.npz"
+        if dest.is_file():
+            try:
+                with np.load(dest, allow_pickle=False) as z:
+                    if str(z["source_key"]) == source_key:
+                        out.append(Frame(dest, f.sequence, f.frame,
+                                         difficulty(z["input"], z["mask"])))
+                        continue
+            except (KeyError, ValueError, OSError):
+                pass  # rebuild below
+        if f.sequence not in sequences:
+            try:
+                sequences[f.sequence] = Sequence(src.sk_root, f.sequence)
+            except (FileNotFoundError, ValueError) as exc:
+                skipped.append(f"{f.key}: {exc}")
+                continue
+        seq = sequences[f.sequence]
+        i = int(f.frame)
+        left_p, right_p = seq.image_path(i, 2), seq.image_path(i, 3)
+        sem_p = seq.path / "semantic_2" / f"{f.frame}.png"
+        need = [left_p, right_p] + ([sem_p] if src.labels == "oracle" else [])
+        missing = [p for p in need if not p.is_file()]
+        if missing:
+            skipped.append(f"{f.key}: {missing[0]} missing")
+            continue
+        left, right = read_image(left_p), read_image(right_p)
+        if src.labels == "oracle":
+            labels = read_semantic(sem_p)
+        else:
+            if labeller is None:
+                labeller = Segmenter.load(seg_file)
+            labels = labeller
+        meta = pair_meta(f.path)
+        grid = GridSpec.from_dict(meta["grid"]) if "grid" in meta else None
+        bev_cfg = BevConfig(**meta["bev_config"]) if "bev_config" in meta else BevConfig()
+        kwargs = {"grid": grid} if grid is not None else {}
+        bev = stereo_to_bev(left, right, seq.calib, disparity="sgbm", labels=labels,
+                            config=bev_cfg, **kwargs)
+        with np.load(f.path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k in ("target", "target_world")}
+        if bev.classes.shape != arrays["target"].shape:
+            raise ValueError(f"{f.path}: stereo BEV {bev.classes.shape} and pair "
+                             f"{arrays['target'].shape} differ in shape")
+        meta = {**meta, "source": f"stereo ({src.labels})"}
+        atomic_save_npz(dest, input=bev.classes.astype(np.uint8), mask=bev.mask.astype(bool),
+                        meta=np.array(json.dumps(meta, sort_keys=True)),
+                        source_key=np.array(source_key), **arrays)
+        out.append(Frame(dest, f.sequence, f.frame, difficulty(bev.classes, bev.mask)))
+    return out, skipped
