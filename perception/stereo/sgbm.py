@@ -6,15 +6,18 @@ pixels, the left border no right pixel sees, and mismatches become NaN. OpenCV's
 output (1/16 px) gives the sub-pixel part.
 
 Default settings, for KITTI-like 1242x375 rectified colour pairs (f ~ 720 px, B ~ 0.53 m,
-f * B ~ 383 px m; they will be tuned on the synthetic stereo set):
+f * B ~ 383 px m), tuned by a grid search on synthetic pairs (below):
 - ``num_disparities=128``: depths down to f * B / 128 ~ 3.0 m; nearer surfaces are too close
   for the map anyway. Cost grows linearly with it.
-- ``block_size=5`` with the usual smoothness penalties P1 = 8 * 3 * 5^2, P2 = 32 * 3 * 5^2 (the
-  OpenCV-documented scaling for 3-channel input): small enough to keep thin poles, large
-  enough for the weak texture of asphalt.
-- ``uniqueness_ratio=10`` (best cost must win by 10 %), ``speckle_window_size=100`` px and
-  ``speckle_range=2`` (x16 inside OpenCV, i.e. 2 px) to remove small isolated blobs,
-  ``pre_filter_cap=63`` (OpenCV's maximum, helps on textureless regions).
+- ``block_size=3`` with the smoothness penalties P1 = 8 * 3 * 3^2, P2 = 32 * 3 * 3^2 (the
+  OpenCV-documented scaling for 3-channel input): the smallest window keeps thin poles and
+  object edges (less foreground fattening); the SGM penalties, not the window, carry the
+  weakly textured asphalt.
+- ``uniqueness_ratio=5`` (best cost must win by 5 %): the left-right check below already
+  removes most ambiguous matches, so a looser ratio keeps more correct pixels.
+- ``speckle_window_size=100`` px and ``speckle_range=2`` (x16 inside OpenCV, i.e. 2 px) to
+  remove small isolated blobs, ``pre_filter_cap=63`` (OpenCV's maximum, helps on
+  textureless regions).
 - ``mode="sgbm_3way"``: OpenCV's faster, parallel 4-path variant (it keeps SGBM's quality
   close to the 5-path mode on driving scenes, at a fraction of the time).
 - ``lr_max_diff=1.0`` px for the consistency check; ``disp12_max_diff=-1`` disables OpenCV's
@@ -22,6 +25,17 @@ f * B ~ 383 px m; they will be tuned on the synthetic stereo set):
 - ``pad_left=True``: OpenCV gives no disparity in the first ``num_disparities`` columns (10 %
   of a KITTI image at 128); padding both images with black columns on the left restores them
   for the disparities that stay inside the image (d <= x), at ~10 % more time.
+
+The grid search (``python -m perception.stereo.tune --data /work/data/synth --sequences 00-02
+--frames-per-sequence 2``, 6 pairs of training sequences 00-02, LR check on, docs/RESULTS.md
+``## Stereo``): num_disparities {96, 128} x block_size {3, 5, 7, 9} x (P1, P2 scale) {(4, 32),
+(8, 32), (8, 96)} x uniqueness_ratio {5, 10, 15} = 72 settings, ranked by D1-all dense
+(outliers |d - d*| > 3 px and > 5 % plus missing pixels, over all ground-truth pixels). The
+winner (128, 3, (8, 32), 5) scores D1-all dense 8.16 % (EPE 0.42 px, D1-all 1.23 % on 93.0 %
+density) against 8.67 % (0.45 px, 1.44 %, 92.7 %) for the previous defaults (128, 5, (8, 32),
+10, rank 11). Best per value: block 3 / 5 / 7 / 9 -> 8.16 / 8.56 / 8.93 / 9.35 %; P2 scale 96
+-> 9.79 % (over-smooths object edges); 96 disparities -> 8.52 % (misses near objects). The
+differences are small: the synthetic texture is rich, real images may favour block 5.
 """
 
 from __future__ import annotations
@@ -48,10 +62,10 @@ class SgbmConfig:
 
     min_disparity: int = 0
     num_disparities: int = 128
-    block_size: int = 5
+    block_size: int = 3
     p1_scale: int = 8
     p2_scale: int = 32
-    uniqueness_ratio: int = 10
+    uniqueness_ratio: int = 5
     speckle_window_size: int = 100
     speckle_range: int = 2
     pre_filter_cap: int = 63
