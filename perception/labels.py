@@ -30,6 +30,7 @@ __all__ = [
     "rgb_to_train",
     "is_obstacle",
     "CITYSCAPES_NAMES",
+    "CITYSCAPES_RGB",
     "CITYSCAPES_TO_TRAIN",
     "cityscapes_to_train",
     "TRAIN_TO_RAW",
@@ -183,6 +184,16 @@ CITYSCAPES_NAMES: tuple[str, ...] = (
     "road", "sidewalk", "building", "wall", "fence", "pole", "traffic light", "traffic sign",
     "vegetation", "terrain", "sky", "person", "rider", "car", "truck", "bus", "train",
     "motorcycle", "bicycle",
+)  # fmt: skip
+# Cityscapes train-id colours (RGB), ids 0..18, as the Cityscapes scripts define them.
+CITYSCAPES_RGB = np.array(
+    [
+        (128, 64, 128), (244, 35, 232), (70, 70, 70), (102, 102, 156), (190, 153, 153),
+        (153, 153, 153), (250, 170, 30), (220, 220, 0), (107, 142, 35), (152, 251, 152),
+        (70, 130, 180), (220, 20, 60), (255, 0, 0), (0, 0, 142), (0, 0, 70), (0, 60, 100),
+        (0, 80, 100), (0, 0, 230), (119, 11, 32),
+    ],
+    dtype=np.uint8,
 )  # fmt: skip
 CITYSCAPES_TO_TRAIN = np.array(
     [9, 11, 13, 14, 14, 18, 19, 19, 15, 17, 0, 6, 7, 1, 4, 5, 5, 3, 2], dtype=np.uint8

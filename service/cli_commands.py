@@ -56,19 +56,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--seg-weights",
         type=Path,
         default=None,
-        help="DeepLabv3+ checkpoint for images sent without labels (default: none)",
+        help="DeepLabv3+ checkpoint for images sent without labels; backbone, classes "
+        "(20 SemanticKITTI or 19 Cityscapes) and input scale are read from the file "
+        "(default weights/segmenter.pt when present)",
     )
     serve.add_argument(
-        "--seg-backbone",
-        choices=("mobilenet", "resnet101"),
-        default="mobilenet",
-        help="backbone of --seg-weights (mobilenet)",
-    )
-    serve.add_argument(
-        "--seg-classes",
-        choices=("cityscapes", "kitti"),
-        default="cityscapes",
-        help="classes --seg-weights predicts: 19 Cityscapes or 20 SemanticKITTI ids",
+        "--no-segmenter",
+        action="store_true",
+        help="load no segmentation model: images must come with per-pixel labels",
     )
     serve.add_argument("--device", default="cpu", help="torch device (cpu)")
     serve.add_argument(
@@ -140,6 +135,8 @@ def run_serve(args: argparse.Namespace) -> int:
     from service.app import create_app
     from service.settings import ServiceSettings
 
+    if args.no_segmenter and args.seg_weights is not None:
+        raise CliError("--seg-weights and --no-segmenter contradict each other: give one")
     for flag, path in (("--weights", args.weights), ("--seg-weights", args.seg_weights)):
         if path is not None and not path.is_file():
             raise CliError(f"{flag} {path}: no such file")
@@ -147,8 +144,7 @@ def run_serve(args: argparse.Namespace) -> int:
         weights=args.weights,
         require_weights=args.weights is not None,
         seg_weights=args.seg_weights,
-        seg_backbone=args.seg_backbone,
-        seg_classes=args.seg_classes,
+        segmenter=not args.no_segmenter,
         device=args.device,
         workers=args.workers,
         queue=args.queue,

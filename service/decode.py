@@ -15,7 +15,7 @@ import numpy as np
 
 from perception.grid import GridSpec
 from perception.io import Calib, parse_calib_text
-from perception.labels import cityscapes_to_train, raw_to_train, rgb_to_train
+from perception.labels import CITYSCAPES_RGB, cityscapes_to_train, raw_to_train, rgb_to_train
 from perception.render import decode_bev
 from service.errors import ServiceError
 
@@ -29,7 +29,6 @@ __all__ = [
     "decode_calib",
     "decode_bev_image",
     "parse_xy",
-    "CITYSCAPES_RGB",
 ]
 
 _SIGNATURES: tuple[tuple[bytes, str], ...] = (
@@ -52,18 +51,6 @@ class LabelsFormat(StrEnum):
     CITYSCAPES_TRAIN = "cityscapes_train"  # grey 8-bit PNG of Cityscapes train ids (255 ignore)
     KITTI_RGB = "kitti_rgb"  # colour image in the SemanticKITTI palette
     CITYSCAPES_RGB = "cityscapes_rgb"  # colour image in the Cityscapes palette
-
-
-# Cityscapes train-id colours (RGB), ids 0..18, as the Cityscapes scripts define them.
-CITYSCAPES_RGB = np.array(
-    [
-        (128, 64, 128), (244, 35, 232), (70, 70, 70), (102, 102, 156), (190, 153, 153),
-        (153, 153, 153), (250, 170, 30), (220, 220, 0), (107, 142, 35), (152, 251, 152),
-        (70, 130, 180), (220, 20, 60), (255, 0, 0), (0, 0, 142), (0, 0, 70), (0, 60, 100),
-        (0, 80, 100), (0, 0, 230), (119, 11, 32),
-    ],
-    dtype=np.int32,
-)  # fmt: skip
 
 
 def sniff_image(data: bytes) -> str | None:
@@ -144,7 +131,8 @@ def _colour_lut_decode(rgb: np.ndarray, palette_to_ids) -> np.ndarray:
 
 
 def _cityscapes_rgb_to_train(colours: np.ndarray, tolerance: float = 30.0) -> np.ndarray:
-    d2 = ((colours[:, None, :].astype(np.int64) - CITYSCAPES_RGB[None]) ** 2).sum(-1)
+    palette = CITYSCAPES_RGB.astype(np.int64)
+    d2 = ((colours[:, None, :].astype(np.int64) - palette[None]) ** 2).sum(-1)
     best = d2.argmin(1)
     cs = np.where(d2[np.arange(len(colours)), best] <= tolerance**2, best, 255)
     return cityscapes_to_train(cs)

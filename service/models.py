@@ -1,20 +1,27 @@
 """Load the service's models once at start-up (``load_models``) and warm them up.
 
 An explicitly configured checkpoint that fails to load is an error (the service must not run
-with something other than what it was told to use). The shipped default inpainting checkpoint
-may be absent in a fresh checkout: then the service runs without it, says so in /readyz and
-/version, and answers ``unknown=inpaint`` with a 503 naming the missing file.
+with something other than what it was told to use). The shipped default checkpoints may be
+absent in a fresh checkout: then the service runs without that model and says so in /readyz
+and /version; without the inpainter it answers ``unknown=inpaint`` with a 503 naming the
+missing file, without the segmenter images sent without labels get a 422 asking for labels.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 
 import numpy as np
 
 from perception.grid import GridSpec
-from perception.labels import cityscapes_to_train
+from perception.pipeline import DisparitySource
+from perception.segmentation.segmenter import (
+    DEFAULT_SEGMENTER_WEIGHTS,
+    Segmenter,
+    SegmenterLike,
+    default_segmenter,
+)
+from perception.stereo.sgbm import SgbmConfig
 from service.plan import Models
 from service.settings import ServiceSettings
 
@@ -41,41 +48,23 @@ def load_inpainter(settings: ServiceSettings) -> tuple[object | None, str | None
         return None, str(exc)
 
 
-def load_segmenter(
-    settings: ServiceSettings,
-) -> tuple[Callable[[np.ndarray], np.ndarray] | None, str | None]:
-    """A function RGB (H, W, 3) uint8 -> train ids (H, W) uint8, or (None, why not)."""
-    if settings.seg_weights is None:
-        return None, "no segmentation checkpoint configured (--seg-weights)"
-    from perception.segmentation.deeplab import load_deeplabv3plus, segment
-
-    cityscapes = settings.seg_classes == "cityscapes"
-    model = load_deeplabv3plus(
-        settings.seg_weights,
-        backbone=settings.seg_backbone,
-        num_classes=19 if cityscapes else 20,
-        device=settings.device,
-    )
-
-    def segmenter(rgb: np.ndarray) -> np.ndarray:
-        ids = segment(model, rgb)
-        return cityscapes_to_train(ids) if cityscapes else ids.astype(np.uint8)
-
-    return segmenter, None
+def load_segmenter(settings: ServiceSettings) -> tuple[SegmenterLike | None, str | None]:
+    """(``Segmenter``, None) or (None, why not). ``seg_weights`` None: the shipped
+    weights/segmenter.pt when present. Backbone, label space and input scale come from the
+    checkpoint (``Segmenter.load``). Raises if an explicitly configured one fails to load."""
+    if not settings.segmenter:
+        return None, "segmentation disabled (--no-segmenter)"
+    if settings.seg_weights is not None:
+        return Segmenter.load(settings.seg_weights, device=settings.device), None
+    if not DEFAULT_SEGMENTER_WEIGHTS.is_file():
+        return None, f"{DEFAULT_SEGMENTER_WEIGHTS} not found and no --seg-weights given"
+    return default_segmenter(settings.device), None
 
 
-def load_stereo() -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray] | None, str | None]:
-    """The disparity function (left, right RGB -> (H, W) float32 px, NaN invalid): SGBM."""
-    try:
-        from perception.stereo.sgbm import SgbmConfig, sgbm_disparity
-    except ImportError as exc:
-        return None, f"stereo matching unavailable: {exc}"
-    config = SgbmConfig()
-
-    def stereo(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        return sgbm_disparity(left, right, config)
-
-    return stereo, None
+def load_stereo() -> tuple[DisparitySource | None, str | None]:
+    """How disparity is computed (``perception.pipeline.stereo_disparity``): SGBM with the
+    tuned ``SgbmConfig`` defaults."""
+    return SgbmConfig(), None
 
 
 def load_models(settings: ServiceSettings) -> Models:

@@ -1,7 +1,7 @@
 """The service's pipeline glue: decoded sensor input -> semantic BEV -> completed BEV -> path.
 
-Every stage is a library call (``perception.bev``, the inpainter, ``planning.grid``,
-``planning.astar``); this module only wires them together, times them, and turns planning
+Every stage is a library call (the shared stages of ``perception.pipeline``, the inpainter,
+``planning.grid``, ``planning.astar``); this module only wires them together, times them, and turns planning
 problems a client caused (start outside the grid, goal inside a wall) into ``ServiceError``.
 
 The unknown policies, as the planner sees cells without a class (train id 0):
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -24,11 +24,19 @@ from typing import Any
 
 import numpy as np
 
-from perception.bev import hull_mask, points_to_bev, scan_to_bev
 from perception.grid import GridSpec
 from perception.io import Calib
 from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
-from perception.stereo.points import disparity_to_points
+from perception.pipeline import (
+    DisparitySource,
+    fuse_lidar_with_image,
+    lidar_to_points,
+    pixel_labels,
+    points_to_bev_map,
+    stereo_disparity,
+    stereo_to_points,
+)
+from perception.segmentation.segmenter import SegmenterLike
 from planning.astar import astar
 from planning.grid import UnknownPolicy, obstacle_grid
 from service.errors import ServiceError
@@ -44,7 +52,6 @@ __all__ = [
     "Timer",
     "build_bev",
     "plan",
-    "fuse_pixel_labels",
     "path_length_m",
 ]
 
@@ -109,15 +116,15 @@ class Models:
 
     inpainter: callable ``(classes, mask) -> result`` with ``.classes``, ``.obstacle_prob``,
         attributes ``name`` and ``version``.
-    segmenter: callable ``rgb (H, W, 3) uint8 -> train ids (H, W) uint8``.
-    stereo: callable ``(left, right) -> disparity (H, W) float32`` pixels, NaN invalid.
+    segmenter: ``rgb (H, W, 3) uint8 -> train ids (H, W) uint8`` (a ``Segmenter``).
+    stereo: how disparity is computed, any ``perception.pipeline.stereo_disparity`` method.
     """
 
     inpainter: Any | None = None
     inpainter_error: str | None = "not loaded"
-    segmenter: Callable[[np.ndarray], np.ndarray] | None = None
+    segmenter: SegmenterLike | None = None
     segmenter_error: str | None = "not loaded"
-    stereo: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    stereo: DisparitySource | None = None
     stereo_error: str | None = "not loaded"
 
 
@@ -171,22 +178,6 @@ class PlanOutcome:
         return "ok" if self.path is not None else "no_path"
 
 
-def fuse_pixel_labels(points: np.ndarray, pixel_train: np.ndarray, calib: Calib) -> np.ndarray:
-    """Camera-lidar fusion: each point (N, 3|4) takes the train id of the image_2 pixel it
-    projects to (``P2 . Tr . X``); points behind the camera or outside the image get 0."""
-    h, w = pixel_train.shape
-    uv, depth = calib.project(points[:, :3], cam=2)
-    ok = np.isfinite(uv).all(axis=1) & (depth > 0.1)
-    u = np.zeros(len(points), np.int64)
-    v = np.zeros(len(points), np.int64)
-    u[ok] = np.floor(uv[ok, 0]).astype(np.int64)
-    v[ok] = np.floor(uv[ok, 1]).astype(np.int64)
-    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    out = np.zeros(len(points), np.uint8)
-    out[ok] = pixel_train[v[ok], u[ok]]
-    return out
-
-
 def _segment(models: Models, rgb: np.ndarray, field_name: str, timer: Timer) -> np.ndarray:
     if models.segmenter is None:
         raise ServiceError(
@@ -196,7 +187,7 @@ def _segment(models: Models, rgb: np.ndarray, field_name: str, timer: Timer) -> 
             f"labels for the '{field_name}' image",
         )
     with timer("segmentation"):
-        return np.asarray(models.segmenter(rgb), dtype=np.uint8)
+        return pixel_labels(rgb, models.segmenter)
 
 
 def build_bev(
@@ -212,11 +203,12 @@ def build_bev(
             if pixel is None:
                 pixel = _segment(models, inp.left, "left", timer)
             with timer("fusion"):
-                train = fuse_pixel_labels(inp.points, pixel, inp.calib)
+                train = fuse_lidar_with_image(inp.points, pixel, inp.calib)
         with timer("bev"):
-            bev = scan_to_bev(inp.points, train, inp.calib, inp.image_size, grid)
+            sem = lidar_to_points(inp.points, train)
+            bev = points_to_bev_map(sem, inp.calib, inp.image_size, grid)
         return bev.classes, bev.mask
-    # Stereo: disparity -> points in the velodyne frame, each remembering its pixel.
+    # Stereo: disparity -> labelled points in the velodyne frame -> BEV.
     if models.stereo is None:
         raise ServiceError(
             503, "left", f"stereo matching is not available in this build ({models.stereo_error})"
@@ -225,13 +217,13 @@ def build_bev(
         models, inp.left, "left", timer
     )
     with timer("stereo"):
-        disparity = models.stereo(inp.left, inp.right)
+        disparity = stereo_disparity(inp.left, inp.right, models.stereo)
     with timer("bev"):
         # Unlabelled pixels (sky, ignored classes) give no points.
-        xyz, pixel_index = disparity_to_points(disparity, inp.calib, valid=pixel > 0)
-        classes = points_to_bev(xyz, pixel.reshape(-1)[pixel_index], grid)
-        mask = hull_mask(classes)
-    return classes, mask
+        sem = stereo_to_points(inp.left, inp.right, inp.calib, disparity=disparity, labels=pixel)
+        h, w = inp.left.shape[:2]
+        bev = points_to_bev_map(sem, inp.calib, (w, h), grid)
+    return bev.classes, bev.mask
 
 
 def _cell_of(

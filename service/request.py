@@ -21,8 +21,7 @@ from functools import lru_cache
 import numpy as np
 
 from perception.grid import GridSpec
-from perception.io import KITTI_IMAGE_SIZES, Calib
-from perception.io.sequence import DEFAULT_IMAGE_SIZE
+from perception.io import Calib, kitti_image_size
 from perception.labels import raw_to_train
 from perception.synth.stereo import kitti_calib
 from service.decode import (
@@ -100,13 +99,6 @@ class PlanJob:
 def default_calib() -> Calib:
     """The calibration used when a request has none: the synthetic KITTI-like rig."""
     return kitti_calib()
-
-
-def _image_size_for(calib: Calib) -> tuple[int, int]:
-    for focal, size in KITTI_IMAGE_SIZES.items():
-        if abs(calib.focal - focal) < 1e-2:
-            return size
-    return DEFAULT_IMAGE_SIZE
 
 
 def input_kind(present: set[str]) -> str:
@@ -231,7 +223,7 @@ def decode_input(job: PlanJob, grid: GridSpec) -> tuple[SensorInput, str | None]
             )
         else:
             point_train = raw_to_train(decode_point_labels(data, len(points)))
-    size = (left.shape[1], left.shape[0]) if left is not None else _image_size_for(calib)
+    size = (left.shape[1], left.shape[0]) if left is not None else kitti_image_size(calib.focal)
     lidar = LidarInput(
         points=points,
         point_train=point_train,

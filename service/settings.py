@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -31,16 +30,15 @@ class ServiceSettings(BaseModel):
     seg_weights: Path | None = Field(
         default=None,
         description=(
-            "DeepLabv3+ checkpoint for images sent without labels. None: no segmentation "
-            "model; such requests get a 422 asking for labels."
+            "DeepLabv3+ checkpoint for images sent without labels (any file "
+            "perception.segmentation.segmenter.Segmenter.load reads: backbone, label space and "
+            "input scale come from the file). None: the shipped weights/segmenter.pt; if that "
+            "is absent, such requests get a 422 asking for labels."
         ),
     )
-    seg_backbone: Literal["mobilenet", "resnet101"] = Field(
-        default="mobilenet", description="Backbone of the segmentation checkpoint."
-    )
-    seg_classes: Literal["cityscapes", "kitti"] = Field(
-        default="cityscapes",
-        description="What the segmentation checkpoint predicts: 19 Cityscapes or 20 KITTI ids.",
+    segmenter: bool = Field(
+        default=True,
+        description="Load a segmentation model at all (False: images need client labels).",
     )
     device: str = Field(default="cpu", description="torch device for the models.")
     workers: int = Field(default=1, ge=1, le=64, description="Plans computed at the same time.")

@@ -35,6 +35,7 @@ from perception.io.sequence import (
     VOXEL_EXTS,
     Sequence,
     find_sequence_dir,
+    kitti_image_size,
     normalise_seq,
 )
 from perception.io.voxels import (
@@ -55,7 +56,7 @@ __all__ = [
     "join_label", "read_labels", "read_scan", "scan_point_count", "split_label", "write_labels",
     "write_scan",
     "DEFAULT_IMAGE_SIZE", "KITTI_IMAGE_SIZES", "VOXEL_EXTS", "Sequence", "find_sequence_dir",
-    "normalise_seq",
+    "kitti_image_size", "normalise_seq",
     "VOXEL_ORIGIN", "VOXEL_SHAPE", "VOXEL_SIZE", "read_voxel_bits", "read_voxel_labels",
     "voxel_centres", "write_voxel_bits", "write_voxel_labels",
 ]  # fmt: skip

@@ -19,7 +19,10 @@ from perception.io.poses import read_poses, read_times, velo_poses
 from perception.io.scan import read_labels, read_scan, scan_point_count
 from perception.io.voxels import read_voxel_bits, read_voxel_labels
 
-__all__ = ["Sequence", "KITTI_IMAGE_SIZES", "DEFAULT_IMAGE_SIZE", "find_sequence_dir", "VOXEL_EXTS"]
+__all__ = [
+    "Sequence", "KITTI_IMAGE_SIZES", "DEFAULT_IMAGE_SIZE", "kitti_image_size",
+    "find_sequence_dir", "VOXEL_EXTS",
+]  # fmt: skip
 
 # image_2 size (W, H) keyed by the colour camera's focal length (reference table, section 4).
 KITTI_IMAGE_SIZES: dict[float, tuple[int, int]] = {
@@ -29,6 +32,15 @@ KITTI_IMAGE_SIZES: dict[float, tuple[int, int]] = {
 }
 DEFAULT_IMAGE_SIZE: tuple[int, int] = (1241, 376)
 VOXEL_EXTS: tuple[str, ...] = ("bin", "label", "invalid", "occluded")
+
+
+def kitti_image_size(focal: float) -> tuple[int, int]:
+    """image_2's (W, H) for a colour-camera focal length in pixels (``Calib.focal``): the KITTI
+    size within 0.01 px of it, else ``DEFAULT_IMAGE_SIZE``."""
+    for f, size in KITTI_IMAGE_SIZES.items():
+        if abs(focal - f) < 1e-2:
+            return size
+    return DEFAULT_IMAGE_SIZE
 
 
 def normalise_seq(seq: str | int) -> str:
@@ -139,10 +151,7 @@ class Sequence:
             if first:
                 return image_size(first[0])
         if self.calib_path.is_file():
-            fx = self.calib.focal
-            for f, size in KITTI_IMAGE_SIZES.items():
-                if abs(fx - f) < 1e-2:
-                    return size
+            return kitti_image_size(self.calib.focal)
         return DEFAULT_IMAGE_SIZE
 
     # -- per-frame files ----------------------------------------------------------------------

@@ -90,8 +90,10 @@ def wait_ready(client: TestClient, timeout_s: float = 60.0) -> None:
 
 @pytest.fixture(scope="session")
 def settings(tiny_weights: Path) -> ServiceSettings:
+    # No segmentation model (not even the shipped one): tests of images without labels say so.
     return ServiceSettings(
-        weights=tiny_weights, require_weights=True, workers=2, queue=4, max_upload_mb=2.0
+        weights=tiny_weights, require_weights=True, segmenter=False, workers=2, queue=4,
+        max_upload_mb=2.0,
     )
 
 

@@ -520,7 +520,7 @@ def test_images_without_labels_go_through_the_segmenter(tmp_path, settings) -> N
     seg = tmp_path / "deeplab.pt"
     torch.save(build_deeplabv3plus("mobilenet", num_classes=20).state_dict(), seg)
     with_seg = settings.model_copy(
-        update={"seg_weights": seg, "seg_classes": "kitti", "warmup": False}
+        update={"seg_weights": seg, "segmenter": True, "warmup": False}
     )
     points, _ = tiny_scan()
     small_left = np.random.default_rng(0).integers(0, 255, (48, 160, 3), dtype=np.uint8)

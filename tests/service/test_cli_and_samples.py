@@ -21,6 +21,14 @@ def test_serve_refuses_a_missing_weights_file(tmp_path, capsys) -> None:
     assert "nope.pt" in err and "no such file" in err and "Traceback" not in err
 
 
+def test_serve_refuses_seg_weights_with_no_segmenter(tmp_path, capsys) -> None:
+    seg = tmp_path / "seg.pt"
+    seg.write_bytes(b"x")
+    assert main(["serve", "--seg-weights", str(seg), "--no-segmenter"]) == 2
+    err = capsys.readouterr().err
+    assert "--no-segmenter" in err and "Traceback" not in err
+
+
 def test_serve_rejects_bad_numbers(capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["serve", "--workers", "0"])

@@ -1,0 +1,46 @@
+"""``service.models.load_segmenter``: which segmentation model the service runs, and how."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from perception.segmentation.deeplab import build_deeplabv3plus
+from perception.segmentation.segmenter import Segmenter, export_segmenter
+from service import models as models_module
+from service.models import load_segmenter
+from service.settings import ServiceSettings
+
+
+def _exported(tmp_path, num_classes: int, input_scale: float):
+    torch.manual_seed(0)
+    raw = tmp_path / f"raw{num_classes}.pt"
+    torch.save(build_deeplabv3plus("mobilenet", num_classes=num_classes).state_dict(), raw)
+    return export_segmenter(raw, tmp_path / f"seg{num_classes}.pt", input_scale=input_scale)
+
+
+def test_the_checkpoint_decides_scale_and_label_space(tmp_path) -> None:
+    path = _exported(tmp_path, 19, input_scale=0.25)
+    seg, err = load_segmenter(ServiceSettings(seg_weights=path))
+    assert err is None and isinstance(seg, Segmenter)
+    assert (seg.input_scale, seg.label_space) == (0.25, "cityscapes")
+    # Cityscapes ids come back as SemanticKITTI train ids at the image's full size.
+    out = seg(np.random.default_rng(0).integers(0, 255, (40, 96, 3), dtype=np.uint8))
+    assert out.shape == (40, 96) and out.dtype == np.uint8 and int(out.max()) < 20
+
+
+def test_no_segmenter_and_missing_default(tmp_path, monkeypatch) -> None:
+    seg, err = load_segmenter(ServiceSettings(segmenter=False))
+    assert seg is None and "--no-segmenter" in err
+    missing = tmp_path / "segmenter.pt"
+    monkeypatch.setattr(models_module, "DEFAULT_SEGMENTER_WEIGHTS", missing)
+    seg, err = load_segmenter(ServiceSettings())
+    assert seg is None and str(missing) in err
+
+
+def test_a_broken_configured_checkpoint_is_an_error(tmp_path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises((ValueError, RuntimeError), match="bad.pt"):
+        load_segmenter(ServiceSettings(seg_weights=bad))
