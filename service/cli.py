@@ -12,11 +12,22 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-__all__ = ["main", "CliError", "SUBCOMMAND_MODULES"]
+__all__ = ["main", "CliError", "SUBCOMMAND_MODULES", "positive_int"]
 
 
 class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 # Modules that provide subcommands, in the order ``imagine --help`` lists them.

@@ -9,14 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from service.cli import positive_int
+
 __all__ = ["register"]
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _sequences(values: list[str]) -> tuple[str, ...]:
@@ -47,10 +42,10 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", required=True, help="pair directory (DIR/XX/NNNNNN.npz)")
     p.add_argument("--out", required=True, help="run directory for checkpoints and logs")
-    p.add_argument("--epochs", type=_positive_int, default=20, help="epochs in all (default 20)")
-    p.add_argument("--batch", type=_positive_int, default=8, help="batch size (default 8)")
+    p.add_argument("--epochs", type=positive_int, default=20, help="epochs in all (default 20)")
+    p.add_argument("--batch", type=positive_int, default=8, help="batch size (default 8)")
     p.add_argument(
-        "--size", type=_positive_int, default=128,
+        "--size", type=positive_int, default=128,
         help="working grid rows; the pairs are majority-pooled to it (default 128: 256 -> 128)",
     )
     p.add_argument("--resume", action="store_true", help="continue RUN_DIR/checkpoint.pt exactly")
@@ -61,12 +56,12 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         help="write a checkpoint at least this often, in minutes (default 10)",
     )
     p.add_argument(
-        "--max-steps", type=_positive_int, default=None,
+        "--max-steps", type=positive_int, default=None,
         help="stop (with a checkpoint) after this many optimiser steps in all",
     )
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
     p.add_argument(
-        "--threads", type=_positive_int, default=None, help="torch threads (default: torch's)"
+        "--threads", type=positive_int, default=None, help="torch threads (default: torch's)"
     )
     p.add_argument(
         "--val-sequences", nargs="+", default=["10"],
@@ -76,9 +71,9 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         "--val-max", type=int, default=200, help="validation pairs at most (default 200)"
     )
     p.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (default 2e-4)")
-    p.add_argument("--width", type=_positive_int, default=32, help="base width (default 32)")
+    p.add_argument("--width", type=positive_int, default=32, help="base width (default 32)")
     p.add_argument(
-        "--refine-width", type=_positive_int, default=None,
+        "--refine-width", type=positive_int, default=None,
         help="base width of the refinement network (default: --width)",
     )
     p.add_argument("--no-attention", action="store_true", help="drop the contextual attention")
@@ -162,7 +157,7 @@ def _register_eval(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-pairs", type=int, default=0, help="evaluate at most this many (0: all)")
     p.add_argument("--baselines-only", action="store_true", help="skip the network")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
     p.add_argument(
         "--precision", choices=("fp32", "bf16"), default="fp32",
         help="network arithmetic: fp32 (default) or bfloat16 autocast (faster on AMX CPUs)",
@@ -230,11 +225,11 @@ def _register_inpaint(subparsers: argparse._SubParsersAction) -> None:
         help="also write the obstacle probability as a PNG (inferno colours, grey outside hull)",
     )
     p.add_argument(
-        "--pool", type=_positive_int, default=None,
+        "--pool", type=positive_int, default=None,
         help="pooling factor to the network's resolution (default: the weights', 2 for 0.2 m)",
     )
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
     p.add_argument(
         "--precision", choices=("fp32", "bf16"), default="fp32",
         help="network arithmetic: fp32 (default) or bfloat16 autocast (faster on AMX CPUs)",

@@ -16,6 +16,7 @@ import math
 from pathlib import Path
 
 from perception.atomic import atomic_write_json
+from service.cli import positive_int
 
 __all__ = ["register", "parse_size"]
 
@@ -26,13 +27,6 @@ def parse_size(text: str) -> tuple[int, int]:
     if not sep or not h.strip().isdigit() or not w.strip().isdigit():
         raise argparse.ArgumentTypeError(f"expected HxW such as 192x384, got {text!r}")
     return int(h), int(w)
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -52,19 +46,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--val", default="10",
                    help="validation sequences scored at the end, '' for none (default 10; "
                    "skipped with a note when they have no images yet)")
-    p.add_argument("--max-val-frames", type=_positive_int, default=None,
+    p.add_argument("--max-val-frames", type=positive_int, default=None,
                    help="score at most this many validation frames (evenly spaced)")
-    p.add_argument("--epochs", type=_positive_int, default=10,
+    p.add_argument("--epochs", type=positive_int, default=10,
                    help="passes over the training images (default 10); an epoch is "
                    "ceil(images / batch) iterations")
-    p.add_argument("--iters", type=_positive_int, default=None,
+    p.add_argument("--iters", type=positive_int, default=None,
                    help="total iterations instead of --epochs")
     p.add_argument("--size", type=parse_size, default=(160, 320), metavar="HxW",
                    help="random crop size in pixels of the scaled images (default 160x320)")
     p.add_argument("--scale", type=float, default=0.5,
                    help="resize factor of the images before cropping; the exported segmenter "
                    "runs at it (default 0.5: 1242x375 -> 621x188)")
-    p.add_argument("--batch-size", type=_positive_int, default=8, help="crops per iteration "
+    p.add_argument("--batch-size", type=positive_int, default=8, help="crops per iteration "
                    "(default 8)")
     p.add_argument("--optimizer", choices=("sgd", "adamw"), default="adamw",
                    help="sgd (momentum 0.9, the public recipe) or adamw (default: faster from "
@@ -74,13 +68,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--jitter", type=float, default=0.2,
                    help="photometric augmentation strength: gain 1 +- J, offset +- 100 J grey "
                    "levels (default 0.2; 0 = off)")
-    p.add_argument("--save-every", type=_positive_int, default=100,
+    p.add_argument("--save-every", type=positive_int, default=100,
                    help="checkpoint interval in iterations (default 100)")
     p.add_argument("--resume", action="store_true",
                    help="continue RUN/latest.pth on the frames listed in RUN/data.json (the "
                    "same settings are required; --iters/--epochs may change)")
     p.add_argument("--seed", type=int, default=0, help="seed of init, crops, flips, jitter")
-    p.add_argument("--threads", type=_positive_int, default=None,
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="torch CPU threads (default: torch's)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")

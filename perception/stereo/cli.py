@@ -14,14 +14,9 @@ import shlex
 import sys
 from pathlib import Path
 
+from service.cli import positive_int
+
 __all__ = ["register"]
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,11 +39,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--segmenter", type=Path, default=None,
                    help="DeepLabv3+ checkpoint (20-class or Cityscapes) instead of the shipped "
                    "weights/segmenter.pt")
-    p.add_argument("--max-frames", type=_positive_int, default=None,
+    p.add_argument("--max-frames", type=positive_int, default=None,
                    help="at most this many frames per sequence, evenly spaced (default: all)")
     p.add_argument("--out", type=Path, default=None,
                    help="write results.json and results.md here (default: print only)")
-    p.add_argument("--threads", type=_positive_int, default=None,
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="CPU threads for OpenCV and torch (default: their own)")
     p.add_argument("--device", default="cpu", help="torch device for the networks")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
