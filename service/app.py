@@ -179,6 +179,7 @@ _FILE_DOC = {
 _ERRORS = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in {
+        400: "The multipart body itself is malformed (cannot be parsed).",
         413: "An upload is over the size limit.",
         415: "Not multipart/form-data, or a file of an unsupported type.",
         422: "Bad input: the body's 'field' names it.",

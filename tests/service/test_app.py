@@ -113,7 +113,7 @@ def test_openapi_documents_plan(client: TestClient) -> None:
     form = op["requestBody"]["content"]["multipart/form-data"]["schema"]
     props = spec["components"]["schemas"][form["$ref"].split("/")[-1]]["properties"]
     assert {"left", "right", "labels", "calib", "scan", "bev", "goal", "unknown"} <= set(props)
-    assert {"413", "415", "422", "503"} <= set(op["responses"])
+    assert {"400", "413", "415", "422", "503"} <= set(op["responses"])
     assert "image/png" in op["responses"]["200"]["content"]
     assert client.get("/docs").status_code == 200
 
@@ -451,6 +451,19 @@ def test_not_multipart_is_415(client: TestClient) -> None:
     assert error_of(r)[:2] == (415, None)
     r = client.post("/plan", data={"goal": "40,0"})  # urlencoded
     assert error_of(r)[:2] == (415, None)
+
+
+def test_malformed_multipart_is_a_documented_400(client: TestClient) -> None:
+    boundary = "7c5156fb04a2177cf9e322ad31ebde44"
+    body = f"--{boundary}\r\nNone--{boundary}--\r\n".encode()
+    r = client.post(
+        "/plan",
+        content=body,
+        headers={"Content-Type": f"multipart/form-data; boundary={boundary}"},
+    )
+    code, field, reason = error_of(r)
+    assert (code, field) == (400, None)
+    assert "multipart" in reason.lower()
 
 
 def test_upload_limits_are_413() -> None:

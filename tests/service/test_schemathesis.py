@@ -42,7 +42,14 @@ def _started() -> Iterator[None]:
 
 
 @schema.parametrize()
-@settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck))
+# derandomize: CI must not depend on which 30 examples a run happens to draw; new failure
+# classes are found by raising max_examples locally.
+@settings(
+    max_examples=30,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=list(HealthCheck),
+)
 def test_api_never_5xx(case) -> None:
     case.call_and_validate(
         checks=[
