@@ -83,7 +83,7 @@ class WorldConfig:
     curb_height_m: float = 0.13
     margin_m: float = 45.0
     # Parcels and buildings
-    parcel_width_m: tuple[float, float] = (16.0, 28.0)
+    parcel_width_m: tuple[float, float] = (10.0, 18.0)
     setback_m: tuple[float, float] = (2.5, 7.0)
     building_depth_m: tuple[float, float] = (8.0, 14.0)
     building_width_frac: tuple[float, float] = (0.45, 0.7)
@@ -99,8 +99,8 @@ class WorldConfig:
     backland_building_prob: float = 0.0
     passage_prob: float = 0.08  # per street: a footpath / alley into the block
     # Vegetation
-    yard_tree_density: float = 1.5  # trees per 100 m^2 of open yard
-    bush_density: float = 5.0  # bushes per 100 m^2 of open yard
+    yard_tree_density: float = 4.0  # trees per 100 m^2 of open yard
+    bush_density: float = 15.0  # bushes per 100 m^2 of open yard
     street_tree_prob: float = 0.7  # share of street sides with a row of trees
     street_tree_spacing_m: tuple[float, float] = (8.0, 14.0)
     tree_height_m: tuple[float, float] = (5.0, 14.0)
@@ -118,11 +118,11 @@ class WorldConfig:
     edge_shrub_density: float = 20.0  # bushes / 100 m^2 along woods', parks', fields' street edge
     field_shrub_density: float = 1.5  # bushes per 100 m^2 of open back land (fields)
     undergrowth_density: float = 12.0  # bushes per 100 m^2 in woods
-    front_shrub_density: float = 12.0  # bushes per 100 m^2 of front garden
+    front_shrub_density: float = 25.0  # bushes per 100 m^2 of front garden
     side_hedge_share: float = 0.6  # side / back lot lines that are hedges, not fences
-    hedge_prob: float = 0.7  # front line of a parcel is a hedge
-    front_fence_prob: float = 0.2  # ... or a fence / low wall
-    side_fence_prob: float = 0.6  # side and back lot lines
+    hedge_prob: float = 0.85  # front line of a parcel is a hedge
+    front_fence_prob: float = 0.15  # ... or a fence / low wall (else open)
+    side_fence_prob: float = 1.0  # side and back lot lines
     # Street furniture and objects
     parked_car_rate: float = 0.5  # occupied share of parking-strip length
     driveway_car_prob: float = 0.5
@@ -179,13 +179,13 @@ PRESETS: dict[str, WorldConfig] = {
         curve_prob=0.2, curve_frac=0.1, culdesac_prob=0.1, lane_width_m=(2.9, 3.3),
         four_lane_prob=0.08, parking_prob=0.45, sidewalk_prob=0.95, sidewalk_width_m=(1.8, 3.0),
         verge_prob=0.35, verge_width_m=(1.0, 2.5), corner_radius_m=5.0, curb_height_m=0.14,
-        parcel_width_m=(12.0, 24.0), setback_m=(1.5, 5.0), building_depth_m=(10.0, 16.0),
+        parcel_width_m=(10.0, 18.0), setback_m=(1.5, 5.0), building_depth_m=(10.0, 16.0),
         building_width_frac=(0.7, 1.0), building_height_m=(6.0, 16.0), building_prob=0.85,
         attached_prob=0.45, park_prob=0.06, wood_prob=0.03, lot_prob=0.06,
-        paved_yard_prob=0.15, yard_tree_density=0.6, bush_density=1.0,
+        paved_yard_prob=0.15, yard_tree_density=2.5, bush_density=8.0,
         street_tree_prob=0.6, street_tree_spacing_m=(7.0, 12.0), conifer_prob=0.1,
-        hedge_prob=0.45, front_fence_prob=0.35, side_fence_prob=0.6, parked_car_rate=0.6,
-        undergrowth_density=4.0, side_hedge_share=0.4, front_shrub_density=4.0,
+        hedge_prob=0.5, front_fence_prob=0.5, side_fence_prob=1.0, parked_car_rate=0.6,
+        undergrowth_density=4.0, side_hedge_share=0.4, front_shrub_density=15.0,
         parcel_depth_m=38.0, backland_wood_prob=0.3, backland_building_prob=0.2,
         passage_prob=0.12,
         driveway_car_prob=0.4, truck_share=0.05, bicycle_rate=0.015, person_rate=0.01,
