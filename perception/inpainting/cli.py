@@ -100,6 +100,16 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         "--bf16", action="store_true",
         help="bfloat16 autocast + channels_last: about 2x faster on CPUs with AMX/AVX512-BF16",
     )
+    p.add_argument(
+        "--init", default=None, metavar="CKPT",
+        help="start from these weights (an export such as weights/inpaint.pt, or a training "
+        "checkpoint); its network configuration replaces --width etc.; optimiser and class "
+        "weights start fresh",
+    )
+    p.add_argument(
+        "--select", choices=("miou", "obstacle_iou"), default="miou",
+        help="validation score that picks the exported best epoch (default miou)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_train)
 
@@ -118,6 +128,7 @@ def _run_train(args: argparse.Namespace) -> int:
         val_sequences=_sequences(args.val_sequences), val_max=args.val_max, target=args.target,
         known_weight=args.known_weight, obstacle_weight=args.obstacle_weight,
         adversarial=args.adversarial, adv_weight=args.adv_weight, model=model,
+        select=args.select, init=args.init,
     )  # fmt: skip
     if args.workers < 0:
         raise ValueError(f"--workers must be >= 0, got {args.workers}")

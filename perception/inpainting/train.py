@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from perception.atomic import atomic_write_text
 from perception.inpainting.checkpoint import (
+    load_export,
     read_checkpoint,
     save_export,
     torch_save_atomic,
@@ -88,6 +89,8 @@ class TrainConfig:
     gp_weight: float = 10.0
     critic_lr: float = 1e-4
     critic_width: int = 32
+    select: str = "miou"  # validation score that picks the exported epoch: miou | obstacle_iou
+    init: str | None = None  # weights to start from (export or training checkpoint)
     model: InpaintConfig = field(default_factory=InpaintConfig)
     masks: MaskConfig = field(default_factory=MaskConfig)
 
@@ -97,6 +100,8 @@ class TrainConfig:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0:
             raise ValueError(f"--lr must be > 0, got {self.lr}")
+        if self.select not in ("miou", "obstacle_iou"):
+            raise ValueError(f"--select must be miou or obstacle_iou, got {self.select!r}")
         if self.target not in ("auto", "world", "voxel"):
             raise ValueError(f"--target must be auto, world or voxel, got {self.target!r}")
 
@@ -212,6 +217,8 @@ def train(
     """Train (or resume) a run; returns {"rows": log rows, "step": ..., "best_miou": ...}.
 
     ``cfg`` is ignored on resume except ``epochs`` (the run's stored configuration is used).
+    ``cfg.init`` starts a new run from another run's weights (fine-tuning on new data): the
+    network's configuration is taken from that file, optimiser and class weights start fresh.
     """
     out = Path(out)
     ckpt_path = out / "checkpoint.pt"
@@ -228,6 +235,10 @@ def train(
         cfg = replace(TrainConfig.from_dict(state["train_config"]), epochs=cfg.epochs)
     elif ckpt_path.exists():
         raise ValueError(f"{ckpt_path} exists: pass --resume to continue, or choose a new --out")
+    init_model: torch.nn.Module | None = None
+    if state is None and cfg.init is not None:
+        init_model, init_config, _ = load_export(cfg.init)
+        cfg = replace(cfg, model=init_config)
 
     train_files, val_files = split_pairs(data, cfg.val_sequences)
     if not train_files:
@@ -240,7 +251,10 @@ def train(
     val_files = _val_subset(val_files, cfg.val_max)
 
     torch.manual_seed(cfg.seed)
-    model = InpaintNet(cfg.model).to(device)
+    model = InpaintNet(cfg.model)
+    if init_model is not None:
+        model.load_state_dict(init_model.state_dict())
+    model = model.to(device)
     if run.bf16:
         model = model.to(memory_format=torch.channels_last)
     adv = cfg.adversarial
@@ -294,6 +308,8 @@ def train(
         "train_pairs": len(train_files),
         "seed": cfg.seed,
         "class_weights": [float(w) for w in weights],
+        "select": cfg.select,
+        "init": cfg.init,
     }
 
     def save_state() -> None:
@@ -414,7 +430,8 @@ def train(
             "val_pairs": len(val_set),
         }
         rows.append(row)
-        score = val_miou if math.isfinite(val_miou) else None
+        picked = val_obst if cfg.select == "obstacle_iou" else val_miou
+        score = picked if math.isfinite(picked) else None
         if score is None or score > best:
             best = score if score is not None else best
             save_export(

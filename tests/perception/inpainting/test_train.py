@@ -52,6 +52,31 @@ def test_resume_equals_uninterrupted(tmp_path, adversarial):
     assert strip(full["rows"]) == strip(rest["rows"])
 
 
+def test_init_starts_from_other_weights_with_their_config(tiny_pairs, tmp_path):
+    first = TrainConfig(epochs=1, batch=4, size=32, model=InpaintConfig(width=4))
+    train(tiny_pairs, tmp_path / "a", first, QUIET)
+    src = tmp_path / "a" / "inpaint.pt"
+    # --width 8 asked for, but the init file's width-4 network is what trains
+    cfg = TrainConfig(
+        epochs=1, batch=4, size=32, model=InpaintConfig(width=8), init=str(src),
+        select="obstacle_iou",
+    )
+    train(tiny_pairs, tmp_path / "b", cfg, RunOptions(progress=False, max_steps=0))
+    start = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
+    assert start["step"] == 0 and start["train_config"]["model"]["width"] == 4
+    ref = torch.load(src, weights_only=True)["model"]
+    for key, value in ref.items():
+        assert torch.equal(value, start["model"][key]), key
+    trained = train(tiny_pairs, tmp_path / "c", cfg, QUIET)
+    assert trained["step"] > 0
+    meta = torch.load(tmp_path / "c" / "inpaint.pt", weights_only=True)["meta"]
+    assert meta["select"] == "obstacle_iou" and meta["init"] == str(src)
+    with pytest.raises(ValueError, match="--select"):
+        TrainConfig(select="loss")
+    with pytest.raises(FileNotFoundError):
+        train(tiny_pairs, tmp_path / "d", TrainConfig(init=str(tmp_path / "none.pt")), QUIET)
+
+
 def test_existing_run_needs_resume(tiny_pairs, tmp_path):
     cfg = TrainConfig(epochs=1, batch=4, size=32, model=InpaintConfig(width=4))
     train(tiny_pairs, tmp_path / "run", cfg, RunOptions(progress=False, max_steps=1))
