@@ -1,4 +1,5 @@
-"""``imagine dataset``: BEV training pairs (scan BEV, inpaint mask, voxel ground truth)."""
+"""``imagine dataset``: BEV training pairs (scan BEV, inpaint mask, voxel ground truth), and
+``imagine stereo-pairs``: the same pairs with the input built from the stereo images."""
 
 from __future__ import annotations
 
@@ -53,6 +54,60 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-preview", action="store_true", help="do not write the PNG previews")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+    _register_stereo(subparsers)
+
+
+def _register_stereo(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "stereo-pairs",
+        help="BEV pairs whose input comes from the stereo pipeline (SGBM + labels), targets "
+        "copied from existing lidar pairs",
+        description=(
+            "For every lidar pair PAIRS/XX/NNNNNN.npz of the chosen sequences, run the stereo "
+            "pipeline (SGBM disparity, per-pixel labels from the default segmenter or the data "
+            "set's semantic_2, the same BEV rule) on ROOT's image_2/image_3 of that frame and "
+            "write OUT/XX/NNNNNN.npz with the stereo input and mask and the pair's targets. "
+            "Train on lidar and stereo pairs together with 'imagine train --data PAIRS OUT'. "
+            "Resumable: files built from the same label source are kept."
+        ),
+    )
+    p.add_argument("--pairs", type=Path, required=True, help="lidar pair folder (XX/NNNNNN.npz)")
+    p.add_argument(
+        "--root", type=Path, required=True,
+        help="SemanticKITTI root holding sequences/XX/image_2, image_3 and calib.txt",
+    )  # fmt: skip
+    p.add_argument(
+        "--sequences", default="00-09", help="sequences, e.g. 00-09 or 00,03 (default 00-09)"
+    )
+    p.add_argument("--out", type=Path, required=True, help="output folder for XX/NNNNNN.npz")
+    p.add_argument(
+        "--labels", choices=("segmenter", "oracle"), default="segmenter",
+        help="pixel labels: the default segmenter (what the service uses) or semantic_2 truth",
+    )  # fmt: skip
+    p.add_argument(
+        "--seg-weights", type=Path, default=None,
+        help="segmenter weights (default weights/segmenter.pt)",
+    )  # fmt: skip
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_stereo)
+
+
+def run_stereo(args: argparse.Namespace) -> int:
+    from planning.results.scenes import load_frames
+    from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
+
+    src = StereoSource(Path(args.root), args.labels, args.seg_weights)
+    why = stereo_unavailable(src)
+    if why is not None:
+        raise ValueError(f"stereo pairs {why}")
+    frames = load_frames(args.pairs, parse_sequences(args.sequences))
+    if not frames:
+        raise ValueError(f"{args.pairs}: no pairs in sequences {args.sequences}")
+    done, skipped = build_stereo_pairs(src, frames, args.out, progress=not args.quiet)
+    for line in skipped:
+        print(f"skipped {line}")
+    print(f"{len(done)} stereo pairs in {args.out} ({len(skipped)} frames skipped)")
+    return 0 if done else 2
 
 
 def run(args: argparse.Namespace) -> int:

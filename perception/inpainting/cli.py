@@ -40,7 +40,11 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         description="Train the DeepFill v1 style semantic inpainting network on DIR/XX/*.npz "
         "pairs. Writes RUN_DIR/checkpoint.pt, RUN_DIR/inpaint.pt (best export) and log.csv.",
     )
-    p.add_argument("--data", required=True, help="pair directory (DIR/XX/NNNNNN.npz)")
+    p.add_argument(
+        "--data", required=True, nargs="+",
+        help="pair directories (DIR/XX/NNNNNN.npz); several are pooled, e.g. lidar pairs and "
+        "stereo pairs (imagine stereo-pairs) of the same frames",
+    )
     p.add_argument("--out", required=True, help="run directory for checkpoints and logs")
     p.add_argument("--epochs", type=positive_int, default=20, help="epochs in all (default 20)")
     p.add_argument("--batch", type=positive_int, default=8, help="batch size (default 8)")

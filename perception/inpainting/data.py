@@ -83,11 +83,14 @@ def find_pairs(root: str | Path, sequences: Sequence[str] | None = None) -> list
 
 
 def split_pairs(
-    root: str | Path, val_sequences: Sequence[str]
+    root: str | Path | Sequence[str | Path], val_sequences: Sequence[str]
 ) -> tuple[list[Path], list[Path]]:
-    """(train files, validation files): validation = the given sequences, train = the rest."""
+    """(train files, validation files): validation = the given sequences, train = the rest.
+    ``root`` may be several pair directories (e.g. lidar pairs and stereo pairs of the same
+    frames); a sequence number means the same split in each."""
     val = {f"{int(s):02d}" for s in val_sequences}
-    files = find_pairs(root)
+    roots = [root] if isinstance(root, (str, Path)) else list(root)
+    files = [p for r in roots for p in find_pairs(r)]
     return [p for p in files if p.parent.name not in val], [
         p for p in files if p.parent.name in val
     ]

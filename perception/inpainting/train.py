@@ -22,6 +22,7 @@ import csv
 import io
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -207,8 +208,12 @@ def _fmt(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else round(float(x), 6)
 
 
+def _names(data: str | Path | Sequence[str | Path]) -> str:
+    return str(data) if isinstance(data, (str, Path)) else " ".join(map(str, data))
+
+
 def train(
-    data: str | Path,
+    data: str | Path | Sequence[str | Path],
     out: str | Path,
     cfg: TrainConfig,
     run: RunOptions = RunOptions(),
@@ -243,7 +248,7 @@ def train(
     train_files, val_files = split_pairs(data, cfg.val_sequences)
     if not train_files:
         raise ValueError(
-            f"{data}: no training pairs (DIR/XX/NNNNNN.npz outside sequences "
+            f"{_names(data)}: no training pairs (DIR/XX/NNNNNN.npz outside sequences "
             f"{' '.join(cfg.val_sequences)})"
         )
     factor = _pool_factor(train_files, cfg.size, cfg.model.multiple)

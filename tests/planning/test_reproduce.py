@@ -339,3 +339,26 @@ def test_stereo_pairs_place_the_wall_at_its_depth(tiny: tuple[Path, Path], tmp_p
     stamp = frames[0].path.stat().st_mtime_ns
     again, _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
     assert again[0].path.stat().st_mtime_ns == stamp  # reused, not rebuilt
+
+
+def test_stereo_pairs_command_and_pooled_training(
+    tiny: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from perception.inpainting.data import split_pairs
+
+    data, _ = tiny
+    sk = data.parent / "sk"
+    out = tmp_path / "stereo"
+    rc = main(["stereo-pairs", "--pairs", str(data), "--root", str(sk), "--sequences", "10",
+               "--out", str(out), "--labels", "oracle", "--quiet"])  # fmt: skip
+    assert rc == 0 and "4 stereo pairs" in capsys.readouterr().out
+    assert sorted(p.name for p in (out / "10").glob("*.npz")) == [
+        f"{5 * i:06d}.npz" for i in range(4)
+    ]
+    # pooled with the lidar pairs, a sequence number splits both folders alike
+    train_files, val_files = split_pairs([data, out], ["10"])
+    assert len(train_files) == 2 and len(val_files) == 8
+    assert {p.parent.parent for p in val_files} == {data, out}
+    rc = main(["stereo-pairs", "--pairs", str(data), "--root", str(sk), "--sequences", "03",
+               "--out", str(out), "--labels", "oracle"])  # fmt: skip
+    assert rc == 2 and "no pairs in sequences 03" in capsys.readouterr().err
