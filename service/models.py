@@ -81,7 +81,8 @@ def load_models(settings: ServiceSettings) -> Models:
 
 
 def warm_up(models: Models, grid: GridSpec) -> None:
-    """Compile A* and run the inpainter once, so the first request pays no start-up cost."""
+    """Compile A* and run the inpainter and the segmenter once, so the first request pays no
+    start-up cost (torch's first call allocates and picks kernels)."""
     from planning.astar import warmup
 
     warmup()
@@ -90,3 +91,5 @@ def warm_up(models: Models, grid: GridSpec) -> None:
         classes[: grid.rows // 2] = 9  # road in one half, the rest to inpaint
         mask = classes == 0
         models.inpainter(classes, mask)
+    if models.segmenter is not None:
+        models.segmenter(np.zeros((96, 320, 3), np.uint8))

@@ -44,3 +44,18 @@ def test_a_broken_configured_checkpoint_is_an_error(tmp_path) -> None:
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises((ValueError, RuntimeError), match="bad.pt"):
         load_segmenter(ServiceSettings(seg_weights=bad))
+
+
+def test_warm_up_runs_inpainter_and_segmenter_once() -> None:
+    from perception.grid import GridSpec
+    from service.plan import Models
+
+    calls: list[tuple] = []
+    models = Models(
+        inpainter=lambda classes, mask: calls.append(("inpaint", classes.shape, int(mask.sum()))),
+        segmenter=lambda rgb: calls.append(("segment", rgb.shape, rgb.dtype)),
+    )
+    grid = GridSpec(0.0, 6.4, -3.2, 3.2, 0.2)  # 32 x 32
+    models_module.warm_up(models, grid)
+    assert calls == [("inpaint", (32, 32), 512), ("segment", (96, 320, 3), np.dtype(np.uint8))]
+    models_module.warm_up(Models(), grid)  # nothing loaded: A* only, no error
