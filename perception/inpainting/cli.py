@@ -111,6 +111,12 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         "weights start fresh",
     )
     p.add_argument(
+        "--pool", choices=("majority", "obstacle"), default="obstacle",
+        help="how map cells pool into working cells: obstacle (default: a block with any "
+        "obstacle cell is an obstacle, so thin fences stay closed) or majority (session-1 "
+        "models); kept with the weights",
+    )
+    p.add_argument(
         "--select", choices=("miou", "obstacle_iou"), default="miou",
         help="validation score that picks the exported best epoch (default miou)",
     )
@@ -125,7 +131,7 @@ def _run_train(args: argparse.Namespace) -> int:
     model = InpaintConfig(
         width=args.width, refine_width=args.refine_width, attention=not args.no_attention,
         attn_hole_threshold=args.attn_hole_threshold,
-        attn_source_max_hole=args.attn_source_max_hole,
+        attn_source_max_hole=args.attn_source_max_hole, pool=args.pool,
     )  # fmt: skip
     cfg = TrainConfig(
         epochs=args.epochs, batch=args.batch, size=args.size, lr=args.lr, seed=args.seed,

@@ -44,8 +44,11 @@ class InpaintConfig:
     attn_fuse_k: int = 3
     attn_hole_threshold: float = 0.9
     attn_source_max_hole: float = 0.0
+    pool: str = "majority"  # map -> working grid class pooling: majority | obstacle (resample)
 
     def __post_init__(self) -> None:
+        if self.pool not in ("majority", "obstacle"):
+            raise ValueError(f"InpaintConfig.pool must be majority or obstacle, got {self.pool!r}")
         if self.width < 2 or self.width % 2:
             raise ValueError(f"InpaintConfig.width must be an even number >= 2, got {self.width}")
         if self.refine_width is not None and (self.refine_width < 2 or self.refine_width % 2):

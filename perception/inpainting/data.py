@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from perception.inpainting.resample import majority_pool, pool_map
+from perception.inpainting.resample import PoolRule, class_pool, pool_map
 from perception.labels import NUM_TRAIN
 
 __all__ = [
@@ -178,13 +178,15 @@ def prepare_sample(
     factor: int,
     rng: np.random.Generator | None = None,
     mask_cfg: MaskConfig = MaskConfig(),
+    pool: PoolRule = "majority",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pool, blank and flip one pair -> (classes, mask, target) (h, w) at the working resolution.
+    """Pool (class rule ``pool``), blank and flip one pair -> (classes, mask, target) (h, w) at
+    the working resolution.
 
     With ``rng`` None nothing random happens (validation and evaluation).
     """
-    c, m = pool_map(classes, mask, factor)
-    t = majority_pool(target, factor)
+    c, m = pool_map(classes, mask, factor, class_rule=pool)
+    t = class_pool(target, factor, pool)
     t = np.where(t > 0, t, c)
     if rng is not None:
         blank = random_blank(c.shape, rng, mask_cfg) & (c > 0)
@@ -210,10 +212,11 @@ class PairDataset(Dataset):
         augment: bool = True,
         seed: int = 0,
         mask_cfg: MaskConfig = MaskConfig(),
+        pool: PoolRule = "majority",
     ) -> None:
         self.files = list(files)
         self.factor, self.target, self.augment = factor, target, augment
-        self.seed, self.mask_cfg = seed, mask_cfg
+        self.seed, self.mask_cfg, self.pool = seed, mask_cfg, pool
 
     def __len__(self) -> int:
         return len(self.files)
@@ -222,7 +225,7 @@ class PairDataset(Dataset):
         epoch, index = key if isinstance(key, tuple) else (0, key)
         inp, mask, tgt = load_pair(self.files[index], self.target)
         rng = np.random.default_rng([self.seed, epoch, index]) if self.augment else None
-        c, m, t = prepare_sample(inp, mask, tgt, self.factor, rng, self.mask_cfg)
+        c, m, t = prepare_sample(inp, mask, tgt, self.factor, rng, self.mask_cfg, self.pool)
         return {
             "classes": torch.from_numpy(c.astype(np.int64)),
             "mask": torch.from_numpy(m),
@@ -250,7 +253,11 @@ class EpochBatchSampler(Sampler[list[tuple[int, int]]]):
 
 
 def class_counts(
-    files: Sequence[Path], factor: int, target: TargetSource = "auto", progress: bool = True
+    files: Sequence[Path],
+    factor: int,
+    target: TargetSource = "auto",
+    progress: bool = True,
+    pool: PoolRule = "majority",
 ) -> np.ndarray:
     """Cells per train id (20,) int64 of the training targets at the working resolution."""
     from tqdm import tqdm
@@ -258,7 +265,7 @@ def class_counts(
     counts = np.zeros(NUM_TRAIN, np.int64)
     for path in tqdm(files, desc="class counts", disable=not progress, leave=False):
         inp, mask, tgt = load_pair(path, target)
-        _, _, t = prepare_sample(inp, mask, tgt, factor)
+        _, _, t = prepare_sample(inp, mask, tgt, factor, pool=pool)
         counts += np.bincount(t.ravel(), minlength=NUM_TRAIN)
     counts[0] = 0
     return counts

@@ -179,7 +179,7 @@ class Inpainter:
             raise ValueError(f"pool factor must be >= 1, got {k}")
         h, w = classes.shape
         pc, pm = pad_to_multiple(classes, mask, k * self.config.multiple)
-        cc, cm = pool_map(pc, pm, k)
+        cc, cm = pool_map(pc, pm, k, class_rule=self.config.pool)  # type: ignore[arg-type]
         done_c, probs_c = self.predict_working(cc, cm)
         obst_c = np.clip(probs_c[OBSTACLE_CHANNELS.numpy()].sum(0), 0.0, 1.0)
         done_f = upsample(done_c, k)[:h, :w]

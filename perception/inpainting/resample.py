@@ -2,9 +2,13 @@
 
 Pooling by ``factor`` k turns each k x k block of fine cells into one coarse cell:
 
-* classes: the majority train id among the block's *observed* cells (ties go to the lowest
-  id); 0 where the block has no observed cell. One observed lidar cell is enough to make the
-  coarse cell observed: single scans are sparse and every observation is worth keeping.
+* classes, rule ``"majority"``: the majority train id among the block's *observed* cells
+  (ties go to the lowest id); 0 where the block has no observed cell. One observed lidar cell
+  is enough to make the coarse cell observed: single scans are sparse and every observation is
+  worth keeping. Rule ``"obstacle"``: the same, but a block with any obstacle cell takes the
+  majority among its obstacle cells, so a fence one fine cell thick stays a closed line at the
+  coarse resolution (the majority rule erases it wherever it covers one cell in four; a
+  planner then sees a gap that is not there).
 * inpaint mask, rule ``"any"`` (default): an unobserved coarse cell is in the mask when any of
   its fine cells is; rule ``"majority"``: when at least half of them are. With ``"any"`` every
   fine mask cell lies under an observed or a masked coarse cell, so upsampling the completed
@@ -19,11 +23,16 @@ from typing import Literal
 
 import numpy as np
 
-from perception.labels import NUM_TRAIN
+from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
 
-__all__ = ["majority_pool", "pool_map", "block_any", "upsample", "pad_to_multiple"]
+__all__ = [
+    "majority_pool", "class_pool", "pool_map", "block_any", "upsample", "pad_to_multiple",
+    "POOL_RULES",
+]
 
 MaskRule = Literal["any", "majority"]
+PoolRule = Literal["majority", "obstacle"]
+POOL_RULES: tuple[str, ...] = ("majority", "obstacle")
 
 
 def _check_factor(shape: tuple[int, ...], factor: int) -> None:
@@ -33,6 +42,13 @@ def _check_factor(shape: tuple[int, ...], factor: int) -> None:
 
 def majority_pool(classes: np.ndarray, factor: int) -> np.ndarray:
     """Train ids (H, W) uint8 -> (H/k, W/k) uint8: majority of the nonzero ids per block."""
+    return class_pool(classes, factor, "majority")
+
+
+def class_pool(classes: np.ndarray, factor: int, rule: PoolRule = "majority") -> np.ndarray:
+    """Train ids (H, W) uint8 -> (H/k, W/k) uint8 by ``rule`` (see the module docstring)."""
+    if rule not in POOL_RULES:
+        raise ValueError(f"unknown class pooling rule {rule!r} (use one of {POOL_RULES})")
     classes = np.asarray(classes)
     _check_factor(classes.shape, factor)
     if factor == 1:
@@ -45,6 +61,9 @@ def majority_pool(classes: np.ndarray, factor: int) -> np.ndarray:
     idx = block.ravel() * NUM_TRAIN + classes.ravel().astype(np.int64)
     counts = np.bincount(idx, minlength=hb * wb * NUM_TRAIN).reshape(hb * wb, NUM_TRAIN)
     counts[:, 0] = 0
+    if rule == "obstacle":
+        has_obstacle = counts[:, OBSTACLE_TRAIN].sum(1) > 0
+        counts[np.ix_(has_obstacle, ~OBSTACLE_TRAIN)] = 0
     out = counts.argmax(1).astype(np.uint8)  # argmax takes the first maximum: lowest id
     out[counts.max(1) == 0] = 0
     return out.reshape(hb, wb)
@@ -64,7 +83,11 @@ def _block_share(flags: np.ndarray, factor: int) -> np.ndarray:
 
 
 def pool_map(
-    classes: np.ndarray, mask: np.ndarray, factor: int, rule: MaskRule = "any"
+    classes: np.ndarray,
+    mask: np.ndarray,
+    factor: int,
+    rule: MaskRule = "any",
+    class_rule: PoolRule = "majority",
 ) -> tuple[np.ndarray, np.ndarray]:
     """(classes (H, W) uint8, inpaint mask (H, W) bool) -> the same at 1/k resolution.
 
@@ -74,7 +97,7 @@ def pool_map(
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != classes.shape:
         raise ValueError(f"mask shape {mask.shape} != classes shape {classes.shape}")
-    coarse = majority_pool(classes, factor)
+    coarse = class_pool(classes, factor, class_rule)
     holes = mask & (classes == 0)
     if rule == "any":
         cmask = block_any(holes, factor)

@@ -243,7 +243,8 @@ def train(
     init_model: torch.nn.Module | None = None
     if state is None and cfg.init is not None:
         init_model, init_config, _ = load_export(cfg.init)
-        cfg = replace(cfg, model=init_config)
+        # the architecture comes from the file; the pooling rule is a data choice of this run
+        cfg = replace(cfg, model=replace(init_config, pool=cfg.model.pool))
 
     train_files, val_files = split_pairs(data, cfg.val_sequences)
     if not train_files:
@@ -275,7 +276,9 @@ def train(
         opt_d = torch.optim.Adam(critics.parameters(), lr=cfg.critic_lr, betas=(0.5, 0.9))
 
     if state is None:
-        counts = class_counts(train_files, factor, cfg.target, progress=run.progress)
+        counts = class_counts(
+            train_files, factor, cfg.target, progress=run.progress, pool=cfg.model.pool
+        )
         weights_np = class_weights(
             counts, "median_freq" if cfg.weighting == "median_freq" else "inv_sqrt",
             clip=(0.1, cfg.weight_clip),
@@ -343,8 +346,10 @@ def train(
             ck["rng_cuda"] = torch.cuda.get_rng_state()
         torch_save_atomic(ck, ckpt_path)
 
-    train_set = PairDataset(train_files, factor, cfg.target, True, cfg.seed, cfg.masks)
-    val_set = PairDataset(val_files, factor, cfg.target, augment=False)
+    train_set = PairDataset(
+        train_files, factor, cfg.target, True, cfg.seed, cfg.masks, cfg.model.pool
+    )
+    val_set = PairDataset(val_files, factor, cfg.target, augment=False, pool=cfg.model.pool)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
     last_save = t_start

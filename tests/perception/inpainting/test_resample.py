@@ -73,3 +73,26 @@ def test_pool_errors_and_helpers():
     c, m = pad_to_multiple(np.ones((5, 6), np.uint8), np.ones((5, 6), bool), 4)
     assert c.shape == m.shape == (8, 8)
     assert c[5:].sum() == 0 and not m[:, 6:].any()
+
+
+def test_obstacle_pooling_keeps_thin_fences_closed() -> None:
+    from perception.inpainting.resample import class_pool, pool_map
+
+    road, fence, sidewalk = 9, 14, 11
+    fine = np.full((8, 8), road, np.uint8)
+    fine[:, 3] = fence  # a fence one fine cell thick: half of each 2 x 2 block of column 1
+    fine[1:4, 0] = 0  # unobserved
+    fine[0:2, 6:8] = sidewalk
+    major = class_pool(fine, 2, "majority")
+    obst = class_pool(fine, 2, "obstacle")
+    assert np.all(major[:, 1] == road)  # the majority rule (ties: lowest id) opens the fence
+    assert np.all(obst[:, 1] == fence)  # the obstacle rule keeps it closed
+    assert obst[0, 3] == sidewalk and np.all(obst[:, 0] == road)  # free blocks: majority
+    unknown = np.zeros((4, 4), np.uint8)
+    unknown[0, 0] = 11  # sidewalk; the rest unobserved
+    assert class_pool(unknown, 2, "obstacle")[0, 0] == 11
+    assert class_pool(unknown, 2, "obstacle")[1, 1] == 0
+    c, m = pool_map(fine, np.zeros((8, 8), bool), 2, class_rule="obstacle")
+    assert np.array_equal(c, obst) and not m.any()
+    with pytest.raises(ValueError, match="pooling rule"):
+        class_pool(fine, 2, "mode")

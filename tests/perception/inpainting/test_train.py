@@ -58,12 +58,13 @@ def test_init_starts_from_other_weights_with_their_config(tiny_pairs, tmp_path):
     src = tmp_path / "a" / "inpaint.pt"
     # --width 8 asked for, but the init file's width-4 network is what trains
     cfg = TrainConfig(
-        epochs=1, batch=4, size=32, model=InpaintConfig(width=8), init=str(src),
+        epochs=1, batch=4, size=32, model=InpaintConfig(width=8, pool="obstacle"), init=str(src),
         select="obstacle_iou",
     )
     train(tiny_pairs, tmp_path / "b", cfg, RunOptions(progress=False, max_steps=0))
     start = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
     assert start["step"] == 0 and start["train_config"]["model"]["width"] == 4
+    assert start["train_config"]["model"]["pool"] == "obstacle"  # pooling: this run's choice
     ref = torch.load(src, weights_only=True)["model"]
     for key, value in ref.items():
         assert torch.equal(value, start["model"][key]), key
