@@ -97,6 +97,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--p-block", type=float, default=0.9, metavar="P",
                    help="Probabilistic fill: cells with obstacle probability >= P are blocked "
                    "(default 0.9).")
+    p.add_argument("--planning-truth", choices=("voxel", "world"), default="voxel",
+                   help="What the robot drives over: the voxel ground truth accumulated over "
+                   "the sequence, unknown = free (default: the method's protocol, where "
+                   "SemanticKITTI's voxel BEV was the truth), or the complete world-truth BEV "
+                   "(stricter: obstacles outside the scan's hull count too).")
     p.add_argument("--plan-scale", type=int, default=1, choices=(1, 2), metavar="K",
                    help="Plan on the map grid (1: 0.2 m, default) or pooled by 2 (0.4 m, the "
                    "network's working grid); a coarse cell is occupied if any fine cell is.")
@@ -132,6 +137,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
         lam=args.lam,
         p_block=args.p_block,
         plan_factor=args.plan_scale,
+        planning_truth=args.planning_truth,
         sim=SimConfig(sensor_range=args.sensor_range, sense_every=args.sense_every),
         sigma=args.sigma,
         progress=not args.no_progress,

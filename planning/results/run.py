@@ -99,6 +99,12 @@ class ReproConfig:
     lam: float | None = None  # fixed lambda: no search
     p_block: float = 0.9
     plan_factor: int = 1  # planning grid = map grid pooled by this (1: 0.2 m, 2: 0.4 m)
+    # What the robot drives over: "voxel" = the voxel ground truth accumulated over the
+    # sequence, unknown = free (the method's protocol: SemanticKITTI's voxel BEV was its
+    # truth); "world" = the complete world truth (target_world, falling back to the voxel
+    # target where a pair has none), which also holds every obstacle outside the scan's
+    # hull, where no fill can help.
+    planning_truth: str = "voxel"
     sim: SimConfig = field(default_factory=SimConfig)
     sigma: float = 10.0  # fixed start: Gaussian std around the sensor cell, planning cells
     eval_pairs: int = 0  # test pairs scored for inpainting (0: all)
@@ -124,6 +130,9 @@ class ReproConfig:
             ProbConfig(lam, self.p_block)
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
+        if self.planning_truth not in ("world", "voxel"):
+            raise ValueError(
+                f"planning truth must be 'world' or 'voxel', got {self.planning_truth!r}")
         if self.stereo_labels not in ("segmenter", "oracle"):
             raise ValueError(
                 f"stereo labels must be 'segmenter' or 'oracle', got {self.stereo_labels!r}")
@@ -273,9 +282,10 @@ def _inpainting_scores(
     return scores
 
 
-def _plan_gt(path: Path) -> tuple[np.ndarray, str]:
-    """The truth the robot drives over: target_world when present, else the voxel target."""
-    src = "target_world" if _has_world(path) else "target"
+def _plan_gt(path: Path, truth: str = "world") -> tuple[np.ndarray, str]:
+    """The truth the robot drives over: with ``truth="world"`` target_world when present, else
+    (and with ``truth="voxel"``) the voxel target."""
+    src = "target_world" if truth == "world" and _has_world(path) else "target"
     return load_pair(path, "world" if src == "target_world" else "voxel")[2], src
 
 
@@ -293,6 +303,7 @@ def _lambda_search(
             "pass --lambda to fix it"
         )
     key = _key({"v": 1, "weights": cache.inpainter.version, "lambdas": list(cfg.lambdas),
+                "truth": cfg.planning_truth,
                 "p_block": cfg.p_block, "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
                 "trials": cfg.train_trials, "seed": cfg.seed, "sigma": cfg.sigma,
                 "scenes": [f.key for f in chosen]})
@@ -304,7 +315,7 @@ def _lambda_search(
     def make(f: Frame) -> Callable[[], LambdaJob]:
         def build() -> LambdaJob:
             inp, mask, _ = load_pair(f.path, "voxel")
-            gt_classes, _ = _plan_gt(f.path)
+            gt_classes, _ = _plan_gt(f.path, cfg.planning_truth)
             _, prob, _ = cache.get("lidar", f, inp, mask)
             gt = downsample_occupied(obstacle_grid(gt_classes, UnknownPolicy.FREE),
                                      cfg.plan_factor)
@@ -334,6 +345,7 @@ def _planning(
     scenes computed in this run)."""
     prob = ProbConfig(lam, cfg.p_block)
     key = _key({"v": 1, "weights": cache.inpainter.version, "kind": kind, "lam": lam,
+                "truth": cfg.planning_truth,
                 "p_block": cfg.p_block, "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
                 "trials": cfg.trials, "seed": cfg.seed, "sigma": cfg.sigma})
     folder = cfg.out / "scenes" / kind
@@ -352,7 +364,7 @@ def _planning(
     def make(f: Frame) -> Callable[[], SceneJob]:
         def build() -> SceneJob:
             inp, mask, _ = load_pair(f.path, "voxel")
-            gt_classes, src = _plan_gt(f.path)
+            gt_classes, src = _plan_gt(f.path, cfg.planning_truth)
             done, p, _ = cache.get(kind, f, inp, mask)
             maps = build_maps(inp, mask, done, p, gt_classes, prob, cfg.plan_factor)
             meta[f.key] = {"gt_source": src, "digest": _digest(inp, mask)}
@@ -466,7 +478,7 @@ def _figures(
     fig5_rows: list[list[np.ndarray]] = []
     for f in shows.values():
         inp, mask, _ = load_pair(f.path, "voxel")
-        gt_classes, _ = _plan_gt(f.path)
+        gt_classes, _ = _plan_gt(f.path, cfg.planning_truth)
         done, p, _ = cache.get("lidar", f, inp, mask)
         extra = None
         if with_stereo:

@@ -236,7 +236,7 @@ def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> 
     assert [s["bucket"] for s in lid["scenes"]] == ["easy", "medium", "hard"]
     diffs = [s["difficulty"] for s in lid["scenes"]]
     assert diffs == sorted(diffs)
-    assert all(s["gt_source"] == "target_world" for s in lid["scenes"])
+    assert all(s["gt_source"] == "target" for s in lid["scenes"])  # the method's protocol
     assert doc["lambda"]["chosen"] in (0.5, 1.0, 2.0, 4.0, 8.0)
     assert doc["lambda"]["source"].startswith("search")
     assert doc["stereo"]["available"] is True and doc["stereo"]["pairs"] == 4
@@ -362,3 +362,19 @@ def test_stereo_pairs_command_and_pooled_training(
     rc = main(["stereo-pairs", "--pairs", str(data), "--root", str(sk), "--sequences", "03",
                "--out", str(out), "--labels", "oracle"])  # fmt: skip
     assert rc == 2 and "no pairs in sequences 03" in capsys.readouterr().err
+
+
+def test_planning_truth_picks_voxel_or_world(tiny: tuple[Path, Path]) -> None:
+    from planning.results.run import ReproConfig, _plan_gt
+
+    data, _ = tiny
+    path = data / "10" / "000005.npz"
+    with np.load(path) as z:
+        voxel, world = z["target"], z["target_world"]
+    assert not np.array_equal(voxel, world)
+    gt, src = _plan_gt(path, "voxel")
+    assert src == "target" and np.array_equal(gt, voxel)
+    gt, src = _plan_gt(path, "world")
+    assert src == "target_world" and np.array_equal(gt, world)
+    with pytest.raises(ValueError, match="planning truth"):
+        ReproConfig(data=data, out=data, planning_truth="lidar")
