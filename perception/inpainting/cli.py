@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perception.inpainting.resample import POOL_RULES
 from service.cli import positive_int
 
 __all__ = ["register"]
@@ -111,7 +112,7 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         "weights start fresh",
     )
     p.add_argument(
-        "--pool", choices=("majority", "obstacle"), default="obstacle",
+        "--pool", choices=POOL_RULES, default="obstacle",
         help="how map cells pool into working cells: obstacle (default: a block with any "
         "obstacle cell is an obstacle, so thin fences stay closed) or majority (session-1 "
         "models); kept with the weights",

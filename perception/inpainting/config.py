@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from perception.inpainting.resample import POOL_RULES
 from perception.labels import NUM_TRAIN
 
 __all__ = ["InpaintConfig", "NUM_CLASSES", "IN_CHANNELS"]
@@ -47,8 +48,8 @@ class InpaintConfig:
     pool: str = "majority"  # map -> working grid class pooling: majority | obstacle (resample)
 
     def __post_init__(self) -> None:
-        if self.pool not in ("majority", "obstacle"):
-            raise ValueError(f"InpaintConfig.pool must be majority or obstacle, got {self.pool!r}")
+        if self.pool not in POOL_RULES:
+            raise ValueError(f"InpaintConfig.pool must be one of {POOL_RULES}, got {self.pool!r}")
         if self.width < 2 or self.width % 2:
             raise ValueError(f"InpaintConfig.width must be an even number >= 2, got {self.width}")
         if self.refine_width is not None and (self.refine_width < 2 or self.refine_width % 2):

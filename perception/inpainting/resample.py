@@ -19,7 +19,7 @@ Upsampling is nearest-neighbour (each coarse cell repeated k x k).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -32,7 +32,7 @@ __all__ = [
 
 MaskRule = Literal["any", "majority"]
 PoolRule = Literal["majority", "obstacle"]
-POOL_RULES: tuple[str, ...] = ("majority", "obstacle")
+POOL_RULES: tuple[str, ...] = get_args(PoolRule)
 
 
 def _check_factor(shape: tuple[int, ...], factor: int) -> None:
