@@ -28,6 +28,7 @@ __all__ = [
     "load_export",
     "check_state_dict",
     "torch_save_atomic",
+    "widen_inputs",
 ]
 
 EXPORT_FORMAT = "imagine-inpaint"
@@ -116,3 +117,35 @@ def load_export(
     model.load_state_dict(obj["model"])
     meta = obj.get("meta", {})
     return model, config, dict(meta) if isinstance(meta, dict) else {}
+
+
+def widen_inputs(
+    src: dict[str, torch.Tensor], ref: dict[str, torch.Tensor]
+) -> dict[str, torch.Tensor]:
+    """Fit ``src`` weights to the state dict ``ref`` of a model that reads more input channels.
+
+    Equal shapes are copied; a conv weight (out, in, kh, kw) whose ``in`` grew gets its old
+    weights in the leading input channels and zeros in the new ones, so the widened network
+    computes exactly what the old one did until training teaches it to use the new channels.
+    Any other difference is a ``ValueError`` naming the key.
+    """
+    out: dict[str, torch.Tensor] = {}
+    for key, r in ref.items():
+        if key not in src:
+            raise ValueError(f"initial weights have no key {key!r}")
+        s = src[key]
+        if s.shape == r.shape:
+            out[key] = s.clone()
+        elif (
+            s.ndim == 4 and r.ndim == 4 and s.shape[0] == r.shape[0]
+            and s.shape[2:] == r.shape[2:] and s.shape[1] < r.shape[1]
+        ):  # fmt: skip
+            w = torch.zeros_like(r)
+            w[:, : s.shape[1]] = s
+            out[key] = w
+        else:
+            raise ValueError(
+                f"initial weights: key {key!r} has shape {tuple(s.shape)}, the model expects "
+                f"{tuple(r.shape)}"
+            )
+    return out

@@ -121,6 +121,19 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         "--select", choices=("miou", "obstacle_iou"), default="miou",
         help="validation score that picks the exported best epoch (default miou)",
     )
+    p.add_argument(
+        "--prior", action="store_true",
+        help="also feed the network the nearest-observed label and distance of every hole cell "
+        "(20 extra input channels; with --init they start at zero weight)",
+    )
+    p.add_argument(
+        "--lr-schedule", choices=("constant", "cosine"), default="constant",
+        help="learning rate over the run: constant (default) or cosine from --lr to --lr-min",
+    )
+    p.add_argument("--lr-min", type=float, default=0.0, help="final learning rate of cosine")
+    p.add_argument(
+        "--grad-clip", type=float, default=0.0, help="max gradient norm (default 0: no clipping)"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_run_train)
 
@@ -132,14 +145,15 @@ def _run_train(args: argparse.Namespace) -> int:
     model = InpaintConfig(
         width=args.width, refine_width=args.refine_width, attention=not args.no_attention,
         attn_hole_threshold=args.attn_hole_threshold,
-        attn_source_max_hole=args.attn_source_max_hole, pool=args.pool,
+        attn_source_max_hole=args.attn_source_max_hole, pool=args.pool, prior=args.prior,
     )  # fmt: skip
     cfg = TrainConfig(
         epochs=args.epochs, batch=args.batch, size=args.size, lr=args.lr, seed=args.seed,
         val_sequences=_sequences(args.val_sequences), val_max=args.val_max, target=args.target,
         known_weight=args.known_weight, obstacle_weight=args.obstacle_weight,
         adversarial=args.adversarial, adv_weight=args.adv_weight, model=model,
-        select=args.select, init=args.init,
+        select=args.select, init=args.init, lr_schedule=args.lr_schedule, lr_min=args.lr_min,
+        grad_clip=args.grad_clip,
     )  # fmt: skip
     if args.workers < 0:
         raise ValueError(f"--workers must be >= 0, got {args.workers}")

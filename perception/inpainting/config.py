@@ -31,7 +31,9 @@ class InpaintConfig:
     cells observed): sparse lidar maps have almost no fully observed 4 x 4 block, so the
     paper's "any hole pixel" rule at the input resolution would leave no sources. A source
     patch may read at most ``attn_source_max_hole`` hole feature cells (share; default 0 = none,
-    the paper's rule, so hole features never reach the fill).
+    the paper's rule, so hole features never reach the fill). ``prior`` adds the
+    nearest-observed-label channels of ``perception.inpainting.prior`` to the input (our
+    addition; off = the paper's input).
     """
 
     width: int = 32
@@ -46,6 +48,7 @@ class InpaintConfig:
     attn_hole_threshold: float = 0.9
     attn_source_max_hole: float = 0.0
     pool: str = "majority"  # map -> working grid class pooling: majority | obstacle (resample)
+    prior: bool = False  # also read the nearest-observed prior channels (``prior``)
 
     def __post_init__(self) -> None:
         if self.pool not in POOL_RULES:
@@ -81,6 +84,11 @@ class InpaintConfig:
     def refine(self) -> int:
         """Base width of the refinement network."""
         return self.width if self.refine_width is None else self.refine_width
+
+    @property
+    def in_channels(self) -> int:
+        """Input channels: ``IN_CHANNELS``, plus the 20 prior channels with ``prior``."""
+        return IN_CHANNELS + (NUM_TRAIN if self.prior else 0)
 
     @property
     def multiple(self) -> int:

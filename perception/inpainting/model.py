@@ -2,7 +2,8 @@
 
 Input: train ids (B, H, W) and an inpaint mask (B, H, W), encoded as 22 channels: the one-hot of
 the 20 train ids (channel 0 = unknown), the inpaint mask (unknown cells to fill) and "outside
-the hull" (unknown cells not to fill). Output: logits over the 19 train ids 1..19 (logit k is
+the hull" (unknown cells not to fill), plus with ``InpaintConfig.prior`` the 20 channels of the
+nearest-observed prior (``prior``). Output: logits over the 19 train ids 1..19 (logit k is
 train id k + 1; 0 is never predicted) for the coarse and the refined stage, at every cell.
 
 Coarse stage: 5x5 conv, two stride-2 downsamplings, dilated 3x3 convs (rates 2, 4, 8, 16), two
@@ -25,7 +26,8 @@ from torch.nn import functional as F
 
 from perception.inpainting.attention import ContextualAttention
 from perception.inpainting.blocks import ConvELU, DilatedStack, UpConv
-from perception.inpainting.config import IN_CHANNELS, NUM_CLASSES, InpaintConfig
+from perception.inpainting.config import NUM_CLASSES, InpaintConfig
+from perception.inpainting.prior import prior_channels
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
 
 __all__ = [
@@ -52,8 +54,11 @@ class InpaintOutput(NamedTuple):
     refined: torch.Tensor
 
 
-def encode_input(classes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Train ids (B, H, W) int + inpaint mask (B, H, W) bool -> (B, 22, H, W) float.
+def encode_input(
+    classes: torch.Tensor, mask: torch.Tensor, prior: bool = False
+) -> torch.Tensor:
+    """Train ids (B, H, W) int + inpaint mask (B, H, W) bool -> (B, 22, H, W) float, or
+    (B, 42, H, W) with ``prior`` (the 20 channels of ``prior_channels`` appended).
 
     Mask cells that are observed (class > 0) are treated as observed: they are never filled.
     """
@@ -62,16 +67,20 @@ def encode_input(classes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     hole = mask.bool() & ~known
     outside = ~known & ~hole
     onehot = F.one_hot(classes, NUM_TRAIN).permute(0, 3, 1, 2).float()
-    return torch.cat([onehot, hole[:, None].float(), outside[:, None].float()], dim=1)
+    parts = [onehot, hole[:, None].float(), outside[:, None].float()]
+    if prior:
+        parts.append(prior_channels(classes, hole))
+    return torch.cat(parts, dim=1)
 
 
 def composite(x: torch.Tensor, probs: torch.Tensor) -> torch.Tensor:
     """Put class probabilities into the hole of an encoded input.
 
     Args:
-        x: (B, 22, H, W) from ``encode_input``. probs: (B, 19, H, W) softmax over train ids 1..19.
+        x: (B, C, H, W) from ``encode_input`` (C = 22 or 42). probs: (B, 19, H, W) softmax over
+            train ids 1..19.
 
-    Returns: (B, 22, H, W): hole cells carry ``probs`` (channel 0 = 0), the rest is unchanged.
+    Returns: (B, C, H, W): hole cells carry ``probs`` (channel 0 = 0), the rest is unchanged.
     """
     hole = x[:, NUM_TRAIN : NUM_TRAIN + 1]
     filled = torch.cat([torch.zeros_like(probs[:, :1]), probs], dim=1)
@@ -190,18 +199,18 @@ class InpaintNet(nn.Module):
     def __init__(self, config: InpaintConfig | None = None) -> None:
         super().__init__()
         self.config = config or InpaintConfig()
-        self.coarse = CoarseNet(
-            IN_CHANNELS, NUM_CLASSES, self.config.width, self.config.dilations
-        )
-        self.refine = RefineNet(IN_CHANNELS, NUM_CLASSES, self.config)
+        cin = self.config.in_channels
+        self.coarse = CoarseNet(cin, NUM_CLASSES, self.config.width, self.config.dilations)
+        self.refine = RefineNet(cin, NUM_CLASSES, self.config)
 
     def attention_hole(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 22, H, W) encoded input -> (B, 1, H/4, W/4) bool hole for the attention."""
+        """(B, C, H, W) encoded input -> (B, 1, H/4, W/4) bool hole for the attention."""
         unobserved = x[:, :1]
         return F.avg_pool2d(unobserved, 4) > self.config.attn_hole_threshold
 
     def forward_encoded(self, x: torch.Tensor) -> InpaintOutput:
-        """(B, 22, H, W) encoded input -> InpaintOutput (coarse, refined) (B, 19, H, W)."""
+        """(B, C, H, W) encoded input (``config.in_channels``) -> InpaintOutput (coarse,
+        refined) (B, 19, H, W)."""
         h, w = x.shape[-2:]
         m = self.config.multiple
         if h % m or w % m:
@@ -213,7 +222,7 @@ class InpaintNet(nn.Module):
 
     def forward(self, classes: torch.Tensor, mask: torch.Tensor) -> InpaintOutput:
         """classes (B, H, W) int, mask (B, H, W) bool -> InpaintOutput (B, 19, H, W) each."""
-        return self.forward_encoded(encode_input(classes, mask))
+        return self.forward_encoded(encode_input(classes, mask, self.config.prior))
 
 
 class Critic(nn.Module):

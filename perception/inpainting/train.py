@@ -38,6 +38,7 @@ from perception.inpainting.checkpoint import (
     read_checkpoint,
     save_export,
     torch_save_atomic,
+    widen_inputs,
 )
 from perception.inpainting.config import NUM_CLASSES, InpaintConfig
 from perception.inpainting.data import (
@@ -60,7 +61,7 @@ from perception.inpainting.losses import (
 from perception.inpainting.metrics import confusion, mean_iou, obstacle_scores
 from perception.inpainting.model import Critic, InpaintNet, complete
 
-__all__ = ["TrainConfig", "RunOptions", "train", "TRAIN_FORMAT", "LOG_COLUMNS"]
+__all__ = ["TrainConfig", "RunOptions", "train", "lr_at", "TRAIN_FORMAT", "LOG_COLUMNS"]
 
 TRAIN_FORMAT = "imagine-inpaint-train"
 LOG_COLUMNS = (
@@ -91,6 +92,9 @@ class TrainConfig:
     critic_lr: float = 1e-4
     critic_width: int = 32
     select: str = "miou"  # validation score that picks the exported epoch: miou | obstacle_iou
+    lr_schedule: str = "constant"  # constant | cosine (from lr to lr_min over all epochs)
+    lr_min: float = 0.0
+    grad_clip: float = 0.0  # max gradient norm (0: no clipping)
     init: str | None = None  # weights to start from (export or training checkpoint)
     model: InpaintConfig = field(default_factory=InpaintConfig)
     masks: MaskConfig = field(default_factory=MaskConfig)
@@ -103,6 +107,14 @@ class TrainConfig:
             raise ValueError(f"--lr must be > 0, got {self.lr}")
         if self.select not in ("miou", "obstacle_iou"):
             raise ValueError(f"--select must be miou or obstacle_iou, got {self.select!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(
+                f"--lr-schedule must be constant or cosine, got {self.lr_schedule!r}"
+            )
+        if not 0 <= self.lr_min <= self.lr:
+            raise ValueError(f"--lr-min must be in [0, --lr], got {self.lr_min}")
+        if self.grad_clip < 0:
+            raise ValueError(f"--grad-clip must be >= 0, got {self.grad_clip}")
         if self.target not in ("auto", "world", "voxel"):
             raise ValueError(f"--target must be auto, world or voxel, got {self.target!r}")
 
@@ -195,6 +207,14 @@ def validate(
     return mean_iou(conf), obstacle_scores(conf)["obstacle_iou"]
 
 
+def lr_at(cfg: TrainConfig, step: int, total_steps: int) -> float:
+    """Learning rate of optimiser step ``step`` (0-based) of ``total_steps``."""
+    if cfg.lr_schedule == "constant" or total_steps <= 1:
+        return cfg.lr
+    t = min(max(step / (total_steps - 1), 0.0), 1.0)
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * t))
+
+
 def _write_log(path: Path, rows: list[dict[str, Any]]) -> None:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(LOG_COLUMNS), extrasaction="ignore")
@@ -243,8 +263,14 @@ def train(
     init_model: torch.nn.Module | None = None
     if state is None and cfg.init is not None:
         init_model, init_config, _ = load_export(cfg.init)
-        # the architecture comes from the file; the pooling rule is a data choice of this run
-        cfg = replace(cfg, model=replace(init_config, pool=cfg.model.pool))
+        # the architecture comes from the file; the pooling rule is a data choice of this run,
+        # and the prior channels may be added (zero-initialised: see widen_inputs)
+        cfg = replace(
+            cfg,
+            model=replace(
+                init_config, pool=cfg.model.pool, prior=init_config.prior or cfg.model.prior
+            ),
+        )
 
     train_files, val_files = split_pairs(data, cfg.val_sequences)
     if not train_files:
@@ -259,7 +285,10 @@ def train(
     torch.manual_seed(cfg.seed)
     model = InpaintNet(cfg.model)
     if init_model is not None:
-        model.load_state_dict(init_model.state_dict())
+        try:
+            model.load_state_dict(widen_inputs(init_model.state_dict(), model.state_dict()))
+        except ValueError as exc:
+            raise ValueError(f"--init {cfg.init}: {exc}") from exc
     model = model.to(device)
     if run.bf16:
         model = model.to(memory_format=torch.channels_last)
@@ -401,8 +430,12 @@ def train(
                 total = total + cfg.adv_weight * g_adv
                 terms["critic"] = d_loss.detach()
                 terms["adv_g"] = g_adv.detach()
+            for group in opt.param_groups:
+                group["lr"] = lr_at(cfg, step, cfg.epochs * n_batches)
             opt.zero_grad(set_to_none=True)
             total.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             step += 1
             batch_in_epoch += 1

@@ -7,7 +7,7 @@ import torch
 from perception.inpainting.config import InpaintConfig
 from perception.inpainting.infer import Inpainter
 from perception.inpainting.losses import class_weights, masked_ce
-from perception.inpainting.train import RunOptions, TrainConfig, train
+from perception.inpainting.train import RunOptions, TrainConfig, lr_at, train
 
 QUIET = RunOptions(progress=False)
 
@@ -76,6 +76,48 @@ def test_init_starts_from_other_weights_with_their_config(tiny_pairs, tmp_path):
         TrainConfig(select="loss")
     with pytest.raises(FileNotFoundError):
         train(tiny_pairs, tmp_path / "d", TrainConfig(init=str(tmp_path / "none.pt")), QUIET)
+
+
+def test_init_adds_prior_channels_at_zero_weight(tiny_pairs, tmp_path):
+    first = TrainConfig(epochs=1, batch=4, size=32, model=InpaintConfig(width=4))
+    train(tiny_pairs, tmp_path / "a", first, QUIET)
+    src = tmp_path / "a" / "inpaint.pt"
+    cfg = TrainConfig(
+        epochs=2, batch=2, size=32, init=str(src), model=InpaintConfig(prior=True),
+        lr_schedule="cosine", lr_min=1e-5, grad_clip=1.0,
+    )  # fmt: skip
+    train(tiny_pairs, tmp_path / "b", cfg, RunOptions(progress=False, max_steps=0))
+    start = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
+    assert start["train_config"]["model"]["prior"] is True
+    key = "coarse.encoder.0.conv.weight"
+    old = torch.load(src, weights_only=True)["model"][key]
+    assert start["model"][key].shape[1] == old.shape[1] + 20
+    assert torch.equal(start["model"][key][:, : old.shape[1]], old)
+    assert not start["model"][key][:, old.shape[1] :].any()
+    done = train(tiny_pairs, tmp_path / "c", cfg, QUIET)
+    assert done["step"] == 4
+    ck = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)
+    assert ck["model"][key][:, old.shape[1] :].any()  # the prior weights learned something
+    inp = Inpainter.load(tmp_path / "c" / "inpaint.pt")
+    assert inp.config.prior
+    res = inp(np.where(np.eye(32, dtype=bool), 9, 0).astype(np.uint8), np.ones((32, 32), bool))
+    assert (res.classes > 0).all()
+
+
+def test_cosine_learning_rate():
+    cfg = TrainConfig(lr=1e-3, lr_schedule="cosine", lr_min=1e-5)
+    assert lr_at(cfg, 0, 101) == pytest.approx(1e-3)
+    assert lr_at(cfg, 50, 101) == pytest.approx((1e-3 + 1e-5) / 2)
+    assert lr_at(cfg, 100, 101) == pytest.approx(1e-5)
+    lrs = [lr_at(cfg, s, 101) for s in range(101)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:], strict=False))
+    assert lr_at(TrainConfig(lr=3e-4), 70, 101) == 3e-4
+    with pytest.raises(ValueError, match="--lr-schedule"):
+        TrainConfig(lr_schedule="step")
+    with pytest.raises(ValueError, match="--lr-min"):
+        TrainConfig(lr=1e-4, lr_min=1e-3)
+    with pytest.raises(ValueError, match="--grad-clip"):
+        TrainConfig(grad_clip=-1.0)
 
 
 def test_existing_run_needs_resume(tiny_pairs, tmp_path):
