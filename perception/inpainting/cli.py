@@ -1,4 +1,4 @@
-"""``imagine train``, ``imagine eval-inpaint`` and ``imagine inpaint``."""
+"""``imagine train``, ``imagine eval-inpaint``, ``imagine tune-fusion`` and ``imagine inpaint``."""
 
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ def _sequences(values: list[str]) -> tuple[str, ...]:
 def register(subparsers: argparse._SubParsersAction) -> None:
     _register_train(subparsers)
     _register_eval(subparsers)
+    _register_tune_fusion(subparsers)
     _register_inpaint(subparsers)
 
 
@@ -198,6 +199,10 @@ def _register_eval(subparsers: argparse._SubParsersAction) -> None:
         "--precision", choices=("fp32", "bf16"), default="fp32",
         help="network arithmetic: fp32 (default) or bfloat16 autocast (faster on AMX CPUs)",
     )
+    p.add_argument(
+        "--no-fusion", action="store_true",
+        help="score the network without the fine-resolution fusion stored in the weights",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_eval)
 
@@ -227,7 +232,12 @@ def _run_eval(args: argparse.Namespace) -> int:
             if args.weights
             else Inpainter.default(args.device, args.threads, args.precision)
         )
-        info = {"name": inp.name, "version": inp.version, "weights": str(args.weights or "default")}
+        if args.no_fusion:
+            inp.fusion = None
+        info = {
+            "name": inp.name, "version": inp.version, "weights": str(args.weights or "default"),
+            "fusion": "off" if inp.fusion is None else json.dumps(inp.fusion.to_dict()),
+        }  # fmt: skip
 
         def ours(c: np.ndarray, m: np.ndarray) -> np.ndarray:
             return inp(c, m).classes
@@ -241,6 +251,63 @@ def _run_eval(args: argparse.Namespace) -> int:
     if args.out:
         write_results(args.out, results, rows)
         print(f"wrote {Path(args.out) / 'results.json'}")
+    return 0
+
+
+def _register_tune_fusion(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "tune-fusion",
+        help="pick the fine-resolution fusion of the network with the nearest observation",
+        description="Grid-search the blend of the network's probabilities with the nearest "
+        "observed class (weight * exp(-distance / scale)) by mIoU inside the mask on validation "
+        "pairs, and write a copy of the weights that carries it (Inpainter applies it).",
+    )
+    p.add_argument("--weights", required=True, help="inpainting weights (export or checkpoint)")
+    p.add_argument("--data", required=True, help="pair directory (DIR/XX/NNNNNN.npz)")
+    p.add_argument(
+        "--sequences", nargs="+", required=True, help="validation sequences (never the test one)"
+    )
+    p.add_argument("--out", required=True, help="weights file to write (with the fusion)")
+    p.add_argument(
+        "--target", choices=("auto", "world", "voxel"), default="voxel",
+        help="truth to score against (default voxel, the method's metric)",
+    )
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_tune_fusion)
+
+
+def _run_tune_fusion(args: argparse.Namespace) -> int:
+    from perception.inpainting.checkpoint import load_export, save_export
+    from perception.inpainting.data import find_pairs
+    from perception.inpainting.fusion import tune_fusion
+    from perception.inpainting.infer import Inpainter
+
+    seqs = _sequences(args.sequences)
+    files = find_pairs(args.data, seqs)
+    if not files:
+        raise ValueError(f"{args.data}: no pairs in sequences {' '.join(seqs)}")
+    if Path(args.out).resolve() == Path(args.weights).resolve():
+        raise ValueError("--out must differ from --weights (the input is left untouched)")
+    inp = Inpainter.load(args.weights, threads=args.threads)
+    fusion, rows = tune_fusion(files, inp, target=args.target, progress=not args.no_progress)
+    print("| weight | scale (cells) | mIoU mask | obstacle acc | obstacle IoU |")
+    print("|---:|---:|---:|---:|---:|")
+    for r in sorted(rows, key=lambda r: (r["weight"], r["scale_cells"])):
+        print(
+            f"| {r['weight']:.2f} | {r['scale_cells']:g} | {100 * r['miou_mask']:.2f} | "
+            f"{100 * r['obstacle_acc']:.2f} | {100 * r['obstacle_iou']:.2f} |"
+        )
+    model, config, meta = load_export(args.weights)
+    meta = {k: v for k, v in meta.items() if k != "fusion"}
+    if fusion is not None:
+        meta["fusion"] = {
+            **fusion.to_dict(), "tuned_on": list(seqs), "target": args.target,
+            "pairs": len(files),
+        }  # fmt: skip
+    save_export(args.out, model, config, meta)
+    chosen = "none (the network alone is best)" if fusion is None else str(fusion.to_dict())
+    print(f"fusion: {chosen}; wrote {args.out}")
     return 0
 
 

@@ -6,8 +6,11 @@
 
 The map is pooled to the network's working resolution (``pool_factor``, stored in the weights:
 2 for 0.2 m maps and a 0.4 m network; see ``resample``), completed there, and brought back by
-nearest upsampling. Every observed cell of the caller's map is returned unchanged, every
-inpaint-mask cell gets a class, cells outside the hull stay 0 (unknown).
+nearest upsampling. When the weights carry a fusion (``meta["fusion"]``, written by
+``imagine tune-fusion``), the upsampled probabilities are then blended with the nearest
+observation of the caller's map (``fusion.fuse_nearest``). Every observed cell of the caller's
+map is returned unchanged, every inpaint-mask cell gets a class, cells outside the hull stay 0
+(unknown).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import torch
 
 from perception.inpainting.checkpoint import load_export
 from perception.inpainting.config import InpaintConfig
+from perception.inpainting.fusion import NearestFusion, fuse_nearest
 from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet
 from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
@@ -83,6 +87,8 @@ class Inpainter:
         self.name = name or str(self.meta.get("name", "deepfill-v1-semantic"))
         self.version = version
         self.pool_factor = int(self.meta.get("pool_factor", 2))
+        self.fusion: NearestFusion | None = NearestFusion.from_meta(self.meta)
+        """Fine-resolution fusion applied by ``__call__`` (None: off); set None to disable."""
 
     @classmethod
     def load(
@@ -181,20 +187,31 @@ class Inpainter:
         pc, pm = pad_to_multiple(classes, mask, k * self.config.multiple)
         cc, cm = pool_map(pc, pm, k, class_rule=self.config.pool)  # type: ignore[arg-type]
         done_c, probs_c = self.predict_working(cc, cm)
-        obst_c = np.clip(probs_c[OBSTACLE_CHANNELS.numpy()].sum(0), 0.0, 1.0)
-        done_f = upsample(done_c, k)[:h, :w]
         known = classes > 0
         hole = mask & ~known
         outside = ~known & ~hole
-        out = np.where(known, classes, np.where(hole, done_f, 0)).astype(np.uint8)
-        obst = upsample(obst_c.astype(np.float32), k)[:h, :w].copy()
-        obst[known] = OBSTACLE_TRAIN[classes[known]].astype(np.float32)
-        obst[outside] = np.nan
         probs = None
-        if return_probs:
+        if return_probs or self.fusion is not None:
             probs = upsample(probs_c, k)[:, :h, :w].astype(np.float32, copy=True)
             kr, kc = np.nonzero(known)
             probs[:, known] = 0.0
             probs[classes[known].astype(np.intp) - 1, kr, kc] = 1.0
+        if self.fusion is not None:
+            assert probs is not None
+            probs = fuse_nearest(probs, classes, hole, self.fusion)
+            filled = (probs.argmax(0) + 1).astype(np.uint8)
+            obst = np.clip(probs[OBSTACLE_CHANNELS.numpy()].sum(0), 0.0, 1.0)
+        else:
+            filled = upsample(done_c, k)[:h, :w]
+            obst_c = np.clip(probs_c[OBSTACLE_CHANNELS.numpy()].sum(0), 0.0, 1.0)
+            obst = upsample(obst_c.astype(np.float32), k)[:h, :w]
+        out = np.where(known, classes, np.where(hole, filled, 0)).astype(np.uint8)
+        obst = obst.astype(np.float32, copy=True)
+        obst[known] = OBSTACLE_TRAIN[classes[known]].astype(np.float32)
+        obst[outside] = np.nan
+        if return_probs:
+            assert probs is not None
             probs[:, outside] = np.nan
+        else:
+            probs = None
         return InpaintResult(classes=out, obstacle_prob=obst, probs=probs)
