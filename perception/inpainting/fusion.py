@@ -81,8 +81,8 @@ def fuse_nearest(
 def tune_fusion(
     files: Sequence[Path],
     inpainter: Inpainter,
-    weights: Sequence[float] = (0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9),
-    scales: Sequence[float] = (0.5, 1.0, 2.0, 4.0, 8.0),
+    weights: Sequence[float] = (0.3, 0.5, 0.7, 0.8, 0.9, 1.0),
+    scales: Sequence[float] = (1.0, 1.5, 2.0, 3.0, 4.0, 8.0),
     target: TargetSource = "voxel",
     progress: bool = True,
 ) -> tuple[NearestFusion | None, list[dict[str, float]]]:
