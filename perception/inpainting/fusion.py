@@ -27,7 +27,7 @@ from perception.inpainting.prior import nearest_label
 if TYPE_CHECKING:
     from perception.inpainting.infer import Inpainter
 
-__all__ = ["NearestFusion", "fuse_nearest", "tune_fusion"]
+__all__ = ["NearestFusion", "fuse_nearest", "fused_decision", "tune_fusion"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,53 @@ def fuse_nearest(
     out[:, rows, cols] *= 1.0 - w
     out[near[rows, cols].astype(np.intp) - 1, rows, cols] += w
     return out
+
+
+def fused_decision(
+    probs_c: np.ndarray,
+    factor: int,
+    classes: np.ndarray,
+    hole: np.ndarray,
+    fusion: NearestFusion,
+    obstacle_channels: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The argmax and obstacle probability of ``fuse_nearest`` without building the fused
+    (19, H, W) array: the fused argmax is either the nearest class n or the network's argmax a,
+    and n wins when ``(1 - w) p_n + w >= (1 - w) p_a``.
+
+    Args:
+        probs_c: (19, h, w) probabilities at the working grid (cell = ``factor`` x ``factor``
+            caller cells). classes: (H, W) caller's train ids, H <= h * factor (same for W).
+        hole: (H, W) bool. obstacle_channels: indices (into the 19) of the obstacle classes.
+
+    Returns: (classes (H, W) uint8 train ids on hole cells, 0 elsewhere; obstacle probability
+    (H, W) float32 on hole cells, 0 elsewhere).
+    """
+    h, w = classes.shape
+    arg_c = probs_c.argmax(0)
+    pmax_c = probs_c.max(0)
+    obst_c = probs_c[obstacle_channels].sum(0)
+    is_obst = np.zeros(probs_c.shape[0], bool)
+    is_obst[obstacle_channels] = True
+    out = np.zeros((h, w), np.uint8)
+    obst = np.zeros((h, w), np.float32)
+    rows, cols = np.nonzero(hole)
+    rc, cc = rows // factor, cols // factor
+    out[rows, cols] = arg_c[rc, cc] + 1
+    obst[rows, cols] = obst_c[rc, cc]
+    near, dist = nearest_label(classes)
+    keep = near[rows, cols] > 0
+    rows, cols, rc, cc = rows[keep], cols[keep], rc[keep], cc[keep]
+    if rows.size == 0:
+        return out, obst
+    n = near[rows, cols].astype(np.intp) - 1
+    wt = fusion.weight * np.exp(-dist[rows, cols] / fusion.scale_cells)
+    p_n = probs_c[n, rc, cc]
+    p_a = pmax_c[rc, cc]
+    take = (1.0 - wt) * p_n + wt >= (1.0 - wt) * p_a
+    out[rows[take], cols[take]] = (n[take] + 1).astype(np.uint8)
+    obst[rows, cols] = ((1.0 - wt) * obst_c[rc, cc] + wt * is_obst[n]).astype(np.float32)
+    return out, obst
 
 
 def tune_fusion(

@@ -25,7 +25,7 @@ import torch
 
 from perception.inpainting.checkpoint import load_export
 from perception.inpainting.config import InpaintConfig
-from perception.inpainting.fusion import NearestFusion, fuse_nearest
+from perception.inpainting.fusion import NearestFusion, fuse_nearest, fused_decision
 from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet
 from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
@@ -191,27 +191,26 @@ class Inpainter:
         hole = mask & ~known
         outside = ~known & ~hole
         probs = None
-        if return_probs or self.fusion is not None:
+        if return_probs:
             probs = upsample(probs_c, k)[:, :h, :w].astype(np.float32, copy=True)
             kr, kc = np.nonzero(known)
             probs[:, known] = 0.0
             probs[classes[known].astype(np.intp) - 1, kr, kc] = 1.0
+            if self.fusion is not None:
+                probs = fuse_nearest(probs, classes, hole, self.fusion)
         if self.fusion is not None:
-            assert probs is not None
-            probs = fuse_nearest(probs, classes, hole, self.fusion)
-            filled = (probs.argmax(0) + 1).astype(np.uint8)
-            obst = np.clip(probs[OBSTACLE_CHANNELS.numpy()].sum(0), 0.0, 1.0)
+            # the same decision as the argmax of fuse_nearest, without the (19, H, W) blend
+            filled, obst = fused_decision(
+                probs_c, k, classes, hole, self.fusion, OBSTACLE_CHANNELS.numpy()
+            )
         else:
             filled = upsample(done_c, k)[:h, :w]
             obst_c = np.clip(probs_c[OBSTACLE_CHANNELS.numpy()].sum(0), 0.0, 1.0)
             obst = upsample(obst_c.astype(np.float32), k)[:h, :w]
         out = np.where(known, classes, np.where(hole, filled, 0)).astype(np.uint8)
-        obst = obst.astype(np.float32, copy=True)
+        obst = np.clip(obst, 0.0, 1.0).astype(np.float32, copy=True)
         obst[known] = OBSTACLE_TRAIN[classes[known]].astype(np.float32)
         obst[outside] = np.nan
-        if return_probs:
-            assert probs is not None
+        if probs is not None:
             probs[:, outside] = np.nan
-        else:
-            probs = None
         return InpaintResult(classes=out, obstacle_prob=obst, probs=probs)

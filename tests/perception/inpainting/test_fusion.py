@@ -101,3 +101,21 @@ def test_tune_fusion_cli_writes_weights_that_apply_it(tiny_pairs, random_export,
         "--out", str(out),
     ]) == 2  # fmt: skip
     assert "--out must differ" in capsys.readouterr().err
+
+
+def test_fused_decision_is_the_argmax_of_the_blend():
+    from perception.inpainting.fusion import fused_decision
+    from perception.inpainting.model import OBSTACLE_CHANNELS
+    from perception.inpainting.resample import upsample
+
+    rng = np.random.default_rng(3)
+    probs_c = rng.dirichlet(np.ones(19) * 0.3, size=(20, 24)).transpose(2, 0, 1)
+    classes = np.where(rng.random((40, 45)) < 0.1, rng.integers(1, 20, (40, 45)), 0)
+    classes = classes.astype(np.uint8)
+    hole = (classes == 0) & (rng.random((40, 45)) < 0.9)
+    fusion = NearestFusion(0.8, 2.0)
+    full = fuse_nearest(upsample(probs_c, 2)[:, :40, :45], classes, hole, fusion)
+    filled, obst = fused_decision(probs_c, 2, classes, hole, fusion, OBSTACLE_CHANNELS.numpy())
+    assert np.array_equal(filled[hole], full.argmax(0)[hole] + 1)
+    assert np.allclose(obst[hole], full[OBSTACLE_CHANNELS.numpy()].sum(0)[hole], atol=1e-5)
+    assert (filled[~hole] == 0).all()
