@@ -23,6 +23,7 @@ from tqdm import tqdm
 from perception.inpainting.data import TargetSource, load_pair
 from perception.inpainting.metrics import confusion, mean_iou, obstacle_scores
 from perception.inpainting.prior import nearest_label
+from perception.labels import OBSTACLE_TRAIN
 
 if TYPE_CHECKING:
     from perception.inpainting.infer import Inpainter
@@ -85,6 +86,7 @@ def fused_decision(
     hole: np.ndarray,
     fusion: NearestFusion,
     obstacle_channels: np.ndarray,
+    nearest: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The argmax and obstacle probability of ``fuse_nearest`` without building the fused
     (19, H, W) array: the fused argmax is either the nearest class n or the network's argmax a,
@@ -94,6 +96,7 @@ def fused_decision(
         probs_c: (19, h, w) probabilities at the working grid (cell = ``factor`` x ``factor``
             caller cells). classes: (H, W) caller's train ids, H <= h * factor (same for W).
         hole: (H, W) bool. obstacle_channels: indices (into the 19) of the obstacle classes.
+        nearest: ``nearest_label(classes)`` when the caller already has it.
 
     Returns: (classes (H, W) uint8 train ids on hole cells, 0 elsewhere; obstacle probability
     (H, W) float32 on hole cells, 0 elsewhere).
@@ -110,7 +113,7 @@ def fused_decision(
     rc, cc = rows // factor, cols // factor
     out[rows, cols] = arg_c[rc, cc] + 1
     obst[rows, cols] = obst_c[rc, cc]
-    near, dist = nearest_label(classes)
+    near, dist = nearest_label(classes) if nearest is None else nearest
     keep = near[rows, cols] > 0
     rows, cols, rc, cc = rows[keep], cols[keep], rc[keep], cc[keep]
     if rows.size == 0:
@@ -136,13 +139,14 @@ def tune_fusion(
     """Grid-search the fusion on validation pairs by mIoU inside the mask.
 
     The network runs once per pair (without fusion); every (weight, scale) is scored on the
-    same probabilities. Returns (the best fusion, or None when weight 0 wins; one row per
+    same probabilities with ``fused_decision``, the decision ``Inpainter`` makes. Returns (the best fusion, or None when weight 0 wins; one row per
     setting: weight, scale_cells, miou_mask, obstacle_acc, obstacle_iou).
     """
     if not files:
         raise ValueError("no validation pairs to tune the fusion on")
     grid = [(float(w), float(s)) for w in weights for s in scales if w > 0] + [(0.0, 1.0)]
     conf = {g: np.zeros((20, 20), np.int64) for g in grid}
+    obstacle = np.flatnonzero(OBSTACLE_TRAIN[1:])
     saved = inpainter.fusion
     inpainter.fusion = None
     try:
@@ -152,9 +156,14 @@ def tune_fusion(
             res = inpainter(inp, mask, return_probs=True)
             assert res.probs is not None
             probs = np.nan_to_num(res.probs)
+            nearest = nearest_label(inp)
             for w, s in grid:
-                p = probs if w == 0 else fuse_nearest(probs, inp, hole, NearestFusion(w, s))
-                pred = np.where(hole, p.argmax(0) + 1, res.classes)
+                pred = res.classes
+                if w > 0:
+                    filled, _ = fused_decision(
+                        probs, 1, inp, hole, NearestFusion(w, s), obstacle, nearest
+                    )
+                    pred = np.where(hole, filled, res.classes)
                 conf[(w, s)] += confusion(pred, tgt, hole)
     finally:
         inpainter.fusion = saved
