@@ -17,7 +17,7 @@ road are not obstacles for a ground robot; below them the trunk, pole or road is
 planner needs. The voxel ground truth (``voxels_to_bev``) uses the same ceiling, so the
 network's input and target follow one rule. Ties in height (to 1 mm) go to the higher train id.
 
-Grid layout: ``GridSpec`` (``col = floor(x / res)``, ``row = floor((y_max - y) / res)``).
+Grid layout: ``GridSpec`` (``col = floor(x / res)``, ``row = rows - 1 - floor((y - y_min) / res)``).
 """
 
 from __future__ import annotations

@@ -1,7 +1,10 @@
 """The BEV grid geometry (``GridSpec``) shared by every stage.
 
-Convention (DESIGN.md section 4): velodyne frame x forward, y left. The map is drawn with
-forward to the right: ``col = floor((x - x_min) / res)``, ``row = floor((y_max - y) / res)``.
+Convention: velodyne frame x forward, y left. The map is drawn with forward to the right:
+``col = floor((x - x_min) / res)`` and ``row = rows - 1 - floor((y - y_min) / res)``, i.e. the
+ROS row ``floor((y - y_min) / res)`` counted from the top. Every cell is half-open in both
+axes ([x0, x0 + res) x [y0, y0 + res)), so a point lands in the same cell whether a consumer
+computes the ROS row or this image row (``ros_row`` converts).
 The default covers the SemanticKITTI scene-completion volume (x [0, 51.2), y [-25.6, 25.6),
 0.2 m cells -> 256 x 256) so BEV cells line up 1:1 with the voxel ground truth; voxel index j
 (y from the car's right) is BEV row ``rows - 1 - j``.
@@ -54,8 +57,17 @@ class GridSpec:
     def xy_to_cell(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Metres (velodyne x, y) -> integer (row, col); may lie outside the grid."""
         col = np.floor((np.asarray(x, dtype=np.float64) - self.x_min) / self.resolution)
-        row = np.floor((self.y_max - np.asarray(y, dtype=np.float64)) / self.resolution)
-        return row.astype(np.int64), col.astype(np.int64)
+        ros = np.floor((np.asarray(y, dtype=np.float64) - self.y_min) / self.resolution)
+        return (self.rows - 1 - ros).astype(np.int64), col.astype(np.int64)
+
+    def ros_row(self, row: np.ndarray) -> np.ndarray:
+        """Image row (row 0 = y_max) <-> ROS row (row 0 = y_min); its own inverse."""
+        return self.rows - 1 - np.asarray(row)
+
+    def ros_cell(self, cell: tuple[int, int]) -> tuple[int, int]:
+        """Image (row, col) <-> ROS (row, col): the cell ``floor((y - y_min) / res)``,
+        ``floor((x - x_min) / res)`` a ROS consumer computes."""
+        return int(self.ros_row(int(cell[0]))), int(cell[1])
 
     def cell_to_xy(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Integer (row, col) -> metres (x, y) of the cell centre."""

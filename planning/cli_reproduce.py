@@ -32,6 +32,15 @@ def _lambdas(text: str) -> tuple[float, ...]:
     return values
 
 
+def _kinds(text: str) -> tuple[str, ...]:
+    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
+    bad = [k for k in kinds if k not in ("linear", "logodds")]
+    if bad or not kinds:
+        raise argparse.ArgumentTypeError(
+            f"expected linear, logodds or both (comma-separated), got {text!r}")
+    return kinds
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "reproduce",
@@ -41,7 +50,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "On the test sequence 10 of a BEV pair folder: score the inpainting (mIoU in the "
             "mask, per-class IoU, obstacle accuracy) against nearest and majority fills; run "
             "the replanning study (the method's Table 1) on many scenes for the input, "
-            "inpainted, nearest-fill, probabilistic and GT maps with bootstrap confidence "
+            "inpainted (trust-aware), argmax (the method's walls), nearest-fill and GT maps with bootstrap confidence "
             "intervals; draw the method's Figures 4 and 5; and replace the '## Reproduction' "
             "section of --docs. Resumable: finished scenes are read back from --out."
         ),
@@ -90,13 +99,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "--quick 8).")
     p.add_argument("--lambdas", type=_lambdas,
                    default=DEFAULT_LAMBDAS, metavar="L1,L2,...",
-                   help="Lambdas searched for the probabilistic fill (default "
+                   help="Lambdas searched for the trust-aware planner (ours): an imagined cell "
+                   "costs 1 + lambda * p (default "
                    + ",".join(f"{x:g}" for x in DEFAULT_LAMBDAS) + ").")
     p.add_argument("--lambda", dest="lam", type=float, default=None, metavar="L",
                    help="Fix lambda instead of searching it on the training scenes.")
-    p.add_argument("--p-block", type=float, default=0.9, metavar="P",
-                   help="Probabilistic fill: cells with obstacle probability >= P are blocked "
-                   "(default 0.9).")
+    p.add_argument("--cost", dest="cost_kinds", type=_kinds, default=("linear",),
+                   metavar="K1,K2",
+                   help="Cost forms searched with the lambdas: linear (1 + lambda * p), "
+                   "logodds (1 + lambda * -log(1 - p)), or both (default linear).")
+    p.add_argument("--lethal-p", type=float, default=None, metavar="P",
+                   help="Also treat imagined cells with (calibrated) obstacle probability >= P "
+                   "as walls (default: never; only observed obstacles are lethal).")
     p.add_argument("--planning-truth", choices=("voxel", "world"), default="voxel",
                    help="What the robot drives over: the voxel ground truth accumulated over "
                    "the sequence, unknown = free (default: the method's protocol, where "
@@ -135,7 +149,8 @@ def run_reproduce(args: argparse.Namespace) -> int:
         seed=args.seed,
         lambdas=tuple(args.lambdas),
         lam=args.lam,
-        p_block=args.p_block,
+        cost_kinds=tuple(args.cost_kinds),
+        lethal_p=args.lethal_p,
         plan_factor=args.plan_scale,
         planning_truth=args.planning_truth,
         sim=SimConfig(sensor_range=args.sensor_range, sense_every=args.sense_every),

@@ -40,8 +40,8 @@ __all__ = [
     "choose_lambda",
 ]
 
-DEFAULT_LAMBDAS: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 8.0)
-"""The grid searched for ``lam`` on training scenes."""
+DEFAULT_LAMBDAS: tuple[float, ...] = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+"""The grid searched for ``lam`` on training scenes (``imagine reproduce``)."""
 
 
 @dataclass(frozen=True)

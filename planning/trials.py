@@ -112,8 +112,9 @@ def common_free(occupied_grids: Iterable[np.ndarray]) -> np.ndarray:
 
 
 def sensor_cell(shape: tuple[int, int]) -> Cell:
-    """Where the sensor sits on a BEV map of ``shape``: middle of the left edge (rows//2, 0)."""
-    return int(shape[0]) // 2, 0
+    """Where the sensor (x = 0, y = 0) sits on a BEV map of ``shape``: middle of the left edge,
+    image row ``rows - 1 - rows // 2`` (the ROS row ``rows // 2``: y = 0 opens that row)."""
+    return int(shape[0]) - 1 - int(shape[0]) // 2, 0
 
 
 def sample_trials(

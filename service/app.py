@@ -22,10 +22,11 @@ from starlette.datastructures import UploadFile as StarletteUpload
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from perception.grid import DEFAULT_GRID, GridSpec
+from planning.belief import Footprint, TrustConfig
 from service.decode import LabelsFormat, parse_xy
 from service.errors import ServiceError, error_response, install_error_handlers
 from service.models import load_models, warm_up
-from service.plan import Models, PlanQuery, UnknownMode
+from service.plan import DEFAULT_TRUST, Models, PlanQuery, UnknownMode
 from service.request import (
     FILE_FIELDS,
     VALUE_FIELDS,
@@ -277,11 +278,44 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
         ),
         format: Annotated[OutputFormat, Form(description="json or png.")] = OutputFormat.JSON,
         include: Annotated[
-            str | None, Form(description="Extra JSON layers: semantic,probability,panel.")
+            str | None, Form(description="Extra JSON layers: semantic,probability,cost,panel.")
         ] = None,
         labels_format: Annotated[
             LabelsFormat, Form(description="What a labels image holds.")
         ] = LabelsFormat.KITTI_RAW,
+        imagined_cost: Annotated[
+            float | None,
+            Form(ge=0.0, le=1000.0, description=(
+                "unknown=inpaint: lambda of the cost 1 + lambda * p of an imagined cell (p its "
+                f"obstacle probability; default {DEFAULT_TRUST.lam:g}). Imagined cells are never "
+                "walls unless lethal_confidence is given."
+            )),
+        ] = None,
+        lethal_confidence: Annotated[
+            float | None,
+            Form(gt=0.0, le=1.0, description=(
+                "unknown=inpaint with calibrated weights only: imagined cells with obstacle "
+                "probability >= this are walls too (gives up the guarantee that a path exists "
+                "whenever unknown=free has one). Default: none."
+            )),
+        ] = None,
+        robot_radius: Annotated[
+            float | None,
+            Form(ge=0.0, le=5.0, description=(
+                "Robot radius in metres (default 0: a point robot). Cells whose centre lies "
+                "within it of an observed obstacle are lethal (Nav2 inscribed radius)."
+            )),
+        ] = None,
+        inflation_radius: Annotated[
+            float | None,
+            Form(ge=0.0, le=10.0, description=(
+                "Metres from lethal cells over which an extra cost decays as 4 * exp(-3 * "
+                "(d - robot_radius)) (Nav2 inflation layer; default 0: none)."
+            )),
+        ] = None,
+        corner_cutting: Annotated[
+            bool, Form(description="Allow diagonal moves past an obstacle's corner (default true).")
+        ] = True,
         left: Annotated[UploadFile | None, File(description=_FILE_DOC["left"])] = None,
         right: Annotated[UploadFile | None, File(description=_FILE_DOC["right"])] = None,
         labels: Annotated[UploadFile | None, File(description=_FILE_DOC["labels"])] = None,
@@ -317,10 +351,21 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
         kind = input_kind(set(files))
         for up in files.values():
             check_media(up, kind)
+        robot = robot_radius or 0.0
         query = PlanQuery(
             goal=parse_xy(goal, "goal"),
             start=parse_xy(start, "start") if start not in (None, "") else None,
             unknown=unknown,
+            trust=TrustConfig(
+                lam=DEFAULT_TRUST.lam if imagined_cost is None else imagined_cost,
+                kind=DEFAULT_TRUST.kind,
+                lethal_p=lethal_confidence,
+            ),
+            footprint=Footprint(
+                robot_radius_m=robot,
+                inflation_radius_m=max(robot, inflation_radius or 0.0),
+            ),
+            corner_cutting=corner_cutting,
         )
         job = PlanJob(
             files=files,

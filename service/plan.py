@@ -1,15 +1,23 @@
 """The service's pipeline glue: decoded sensor input -> semantic BEV -> completed BEV -> path.
 
 Every stage is a library call (the shared stages of ``perception.pipeline``, the inpainter,
-``planning.grid``, ``planning.astar``); this module only wires them together, times them, and turns planning
-problems a client caused (start outside the grid, goal inside a wall) into ``ServiceError``.
+``planning.belief``, ``planning.astar``); this module only wires them together, times them, and
+turns planning problems a client caused (start outside the grid, goal inside a wall) into
+``ServiceError``.
 
-The unknown policies, as the planner sees cells without a class (train id 0):
+The unknown policies, as the planner sees cells without an observation:
 
-* ``inpaint``: the inpainter fills the cells inside the hull; cells it leaves unknown (outside
-  the hull) are then free (the method's planner drove through grey space too).
+* ``inpaint`` (default): the inpainter fills the cells inside the hull. The result is a belief,
+  not an observation (``planning.belief``): only observed obstacles are lethal; an imagined
+  cell costs ``1 + lam * p`` (its obstacle probability), so the planner finds a path whenever
+  ``unknown=free`` does. Optionally (``lethal_confidence``) imagined cells at least that likely
+  to be obstacles are lethal too, which gives that guarantee up. Cells outside the hull are
+  free, as the method's planner drove through grey space too.
 * ``free``: every unknown cell is free (the optimistic baseline).
 * ``occupied``: every unknown cell is an obstacle (the pessimistic one).
+
+A robot footprint (``planning.belief.Footprint``) inflates the lethal cells the same way under
+every policy. Cells in user-facing text are ROS (row, col): ``row = floor((y - y_min) / res)``.
 """
 
 from __future__ import annotations
@@ -38,7 +46,14 @@ from perception.pipeline import (
 )
 from perception.segmentation.segmenter import SegmenterLike
 from planning.astar import astar
-from planning.grid import UnknownPolicy, obstacle_grid
+from planning.belief import (
+    CellSource,
+    Footprint,
+    TrustConfig,
+    cell_sources,
+    inflate,
+    trust_costs,
+)
 from service.errors import ServiceError
 
 __all__ = [
@@ -101,13 +116,22 @@ class BevInput:
 SensorInput = StereoInput | LidarInput | BevInput
 
 
+DEFAULT_TRUST = TrustConfig(lam=8.0)
+"""The service's default cost model for imagined cells (chosen by ``imagine reproduce``'s
+search on training scenes, docs/RESULTS.md)."""
+
+
 @dataclass(frozen=True)
 class PlanQuery:
-    """Where to plan: metres in the velodyne frame; ``start=None`` means the sensor (0, 0)."""
+    """Where and how to plan: metres in the velodyne frame; ``start=None`` means the sensor
+    (0, 0). ``trust`` prices imagined cells (unknown=inpaint); ``footprint`` is the robot."""
 
     goal: tuple[float, float]
     start: tuple[float, float] | None = None
     unknown: UnknownMode = UnknownMode.INPAINT
+    trust: TrustConfig = DEFAULT_TRUST
+    footprint: Footprint = Footprint()
+    corner_cutting: bool = True
 
 
 @dataclass
@@ -149,7 +173,9 @@ class PlanOutcome:
 
     input_classes/input_mask: the BEV before completion. classes: after the unknown policy
     (inpainted cells filled; 0 where still unknown). obstacle_prob: (H, W) float32 in [0, 1].
-    occupied: the grid A* planned on. path: (row, col) cells start..goal, None if no path.
+    source: (H, W) uint8 ``CellSource``. occupied: the lethal grid A* planned on (after the
+    footprint). cost: (H, W) float64 >= 1, the per-cell cost it planned with. path: (row, col)
+    cells start..goal, None if no path.
     """
 
     grid: GridSpec
@@ -159,7 +185,9 @@ class PlanOutcome:
     input_mask: np.ndarray
     classes: np.ndarray
     obstacle_prob: np.ndarray
+    source: np.ndarray
     occupied: np.ndarray
+    cost: np.ndarray
     start_xy: tuple[float, float]
     goal_xy: tuple[float, float]
     start_cell: tuple[int, int]
@@ -172,6 +200,9 @@ class PlanOutcome:
     calib: Calib | None = None
     calib_source: str | None = None
     notes: list[str] = field(default_factory=list)
+    trust: TrustConfig | None = None
+    footprint: Footprint = Footprint()
+    corner_cutting: bool = True
 
     @property
     def status(self) -> str:
@@ -240,27 +271,43 @@ def _cell_of(
     return int(r), int(c)
 
 
-def _check_free(
-    occupied: np.ndarray,
-    classes: np.ndarray,
-    observed: np.ndarray,
+def _endpoint(
+    name: str,
     cell: tuple[int, int],
     xy: tuple[float, float],
-    field_name: str,
+    grid: GridSpec,
+    lethal: np.ndarray,
+    source: np.ndarray,
+    classes: np.ndarray,
+    prob: np.ndarray,
     unknown: UnknownMode,
+    notes: list[str],
 ) -> None:
-    if not occupied[cell]:
-        return
+    """Refuse an endpoint that only an observation makes lethal; plan to one that a belief
+    would wall off (clearing it in ``lethal``), with a note. Cells are named in ROS order."""
+    src = int(source[cell])
     cls = int(classes[cell])
-    if cls == 0:
-        what = f"unknown space, which unknown={unknown.value} treats as an obstacle"
-    elif observed[cell]:
-        what = f"an obstacle ({TRAIN_NAMES[cls]})"
+    where = f"({xy[0]:g}, {xy[1]:g}) m, cell {grid.ros_cell(cell)} [row, col]"
+    imagined = src in (CellSource.IMAGINED_FREE, CellSource.IMAGINED_OBSTACLE)
+    if imagined and OBSTACLE_TRAIN[cls]:
+        p = float(prob[cell])
+        notes.append(
+            f"the {name} {where} lies in an obstacle the inpainting model imagined "
+            f"({TRAIN_NAMES[cls]}, p = {p:.2f}): planned to it anyway, since an imagined cell is "
+            "a belief; check it on arrival"
+        )
+    if not lethal[cell]:
+        return
+    if imagined:
+        lethal[cell] = False  # a guess never refuses an endpoint
+        return
+    if src == CellSource.OBSERVED_OBSTACLE:
+        what = f"an observed obstacle ({TRAIN_NAMES[cls]})"
+    elif src == CellSource.UNKNOWN and unknown is UnknownMode.OCCUPIED:
+        what = "unknown space, which unknown=occupied treats as an obstacle"
     else:
-        what = f"an obstacle the inpainting model imagined ({TRAIN_NAMES[cls]})"
-    raise ServiceError(
-        422, field_name, f"({xy[0]:g}, {xy[1]:g}) m, cell {cell}, lies in {what}"
-    )
+        what = "the robot's inflated footprint around an observed obstacle (robot_radius)"
+    raise ServiceError(422, name, f"{where} lies in {what}")
 
 
 def path_length_m(path: list[tuple[int, int]], resolution: float) -> float:
@@ -289,30 +336,50 @@ def plan(
 
     input_classes, input_mask = build_bev(inp, models, grid, timer)
     model_info: tuple[str, str] | None = None
+    notes: list[str] = []
+    trust: TrustConfig | None = None
     if query.unknown is UnknownMode.INPAINT:
         with timer("inpaint"):
             result = models.inpainter(input_classes, input_mask)
         classes = np.asarray(result.classes, dtype=np.uint8)
         prob = np.asarray(result.obstacle_prob, dtype=np.float32)
         model_info = (str(models.inpainter.name), str(models.inpainter.version))
-        policy = UnknownPolicy.FREE
+        trust = query.trust
+        if trust.lethal_p is not None and getattr(models.inpainter, "calibration", None) is None:
+            raise ServiceError(
+                422,
+                "lethal_confidence",
+                "the loaded inpainting model has no calibrated probabilities (run 'imagine "
+                "calibrate'), so a confidence threshold would mean nothing; leave it out",
+            )
     else:
         classes = input_classes
-        policy = UnknownPolicy(query.unknown.value)
         prob = OBSTACLE_TRAIN[classes].astype(np.float32)
         prob[classes == 0] = np.nan  # as the inpainter reports cells it leaves unknown
 
     with timer("plan"):
-        occupied = obstacle_grid(classes, policy)
-        notes: list[str] = []
-        if query.start is None and occupied[start_cell]:
+        source = cell_sources(input_classes, classes)
+        lethal, cost = trust_costs(source, prob, trust or TrustConfig(lam=0.0))
+        if query.unknown is UnknownMode.OCCUPIED:
+            lethal |= source == CellSource.UNKNOWN
+        lethal, cost = inflate(lethal, cost, query.footprint, grid.resolution)
+        if query.start is None and lethal[start_cell]:
             # The robot stands at the sensor: its own cell is free whatever the map says.
-            occupied[start_cell] = False
+            lethal[start_cell] = False
             notes.append("the sensor's cell was marked free: the robot stands there")
-        observed = input_classes > 0
         for name, cell, xy in (("start", start_cell, start_xy), ("goal", goal_cell, query.goal)):
-            _check_free(occupied, classes, observed, cell, xy, name, query.unknown)
-        path = astar(occupied, start_cell, goal_cell)
+            _endpoint(name, cell, xy, grid, lethal, source, classes, prob, query.unknown, notes)
+        path = astar(
+            lethal, start_cell, goal_cell, corner_cutting=query.corner_cutting,
+            cell_cost=None if np.all(cost == 1.0) else cost,
+        )
+    if path is not None and trust is not None:
+        on_path = np.array([source[c] == CellSource.IMAGINED_OBSTACLE for c in path])
+        if on_path.any():
+            notes.append(
+                f"the path crosses {int(on_path.sum())} imagined obstacle cell(s): no other way "
+                "was cheaper; they are beliefs, drive carefully and replan when they are seen"
+            )
     length = path_length_m(path, grid.resolution) if path is not None else None
     calib = inp.calib if isinstance(inp, StereoInput | LidarInput) else None
     return PlanOutcome(
@@ -323,7 +390,9 @@ def plan(
         input_mask=input_mask,
         classes=classes,
         obstacle_prob=prob,
-        occupied=occupied,
+        source=source,
+        occupied=lethal,
+        cost=cost,
         start_xy=start_xy,
         goal_xy=query.goal,
         start_cell=start_cell,
@@ -335,5 +404,8 @@ def plan(
         timings_ms=timer.ms,
         calib=calib,
         notes=notes,
+        trust=trust,
+        footprint=query.footprint,
+        corner_cutting=query.corner_cutting,
     )
 

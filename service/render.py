@@ -8,6 +8,7 @@ import numpy as np
 
 from perception.labels import TRAIN_NAMES, TRAIN_RGB
 from perception.render import render_bev
+from planning.belief import CellSource
 from service.plan import PlanOutcome
 
 __all__ = ["render_panel", "encode_png", "obstacle_image"]
@@ -20,7 +21,9 @@ _TEXT = (20, 20, 20)
 # Obstacle-map colours (RGB).
 _FREE = (255, 255, 255)
 _OBSTACLE = (40, 40, 40)
-_IMAGINED = (150, 70, 160)  # obstacles the model imagined in cells the sensor did not see
+_IMAGINED = (150, 70, 160)  # an imagined cell of obstacle probability 1 (shaded by p)
+_IMAGINED_LETHAL = (80, 0, 100)  # imagined cells made walls by lethal_confidence
+_INFLATED = (150, 150, 150)  # lethal through the robot footprint
 _UNKNOWN = (200, 200, 200)
 _UNKNOWN_OCCUPIED = (120, 120, 120)
 _PATH = (230, 30, 30)
@@ -29,17 +32,26 @@ _GOAL = (30, 80, 255)
 
 
 def obstacle_image(out: PlanOutcome) -> np.ndarray:
-    """(H, W, 3) RGB of the grid A* planned on: free white, observed obstacles dark, imagined
-    obstacles purple, unknown cells (as the policy treated them) light grey."""
+    """(H, W, 3) RGB of the belief A* planned on: observed free white, observed obstacles dark
+    (walls), imagined cells shaded from white to purple by their obstacle probability (costs,
+    not walls), cells lethal only through the robot footprint mid grey, imagined cells made
+    lethal by ``lethal_confidence`` deep purple, unknown cells light grey."""
     img = np.empty(out.grid.shape + (3,), np.uint8)
     img[:] = _FREE
-    unknown = out.classes == 0
+    src = out.source
+    unknown = src == CellSource.UNKNOWN
     img[unknown] = _UNKNOWN
-    observed = out.input_classes > 0
-    img[out.occupied & observed] = _OBSTACLE
-    img[out.occupied & ~observed & ~unknown] = _IMAGINED
+    imagined = (src == CellSource.IMAGINED_FREE) | (src == CellSource.IMAGINED_OBSTACLE)
+    p = np.nan_to_num(np.asarray(out.obstacle_prob, np.float64), nan=0.5)[imagined]
+    shade = np.asarray(_FREE, np.float64) + p[:, None] * (
+        np.asarray(_IMAGINED, np.float64) - np.asarray(_FREE, np.float64))
+    img[imagined] = np.clip(np.rint(shade), 0, 255).astype(np.uint8)
+    observed_obstacle = src == CellSource.OBSERVED_OBSTACLE
+    img[out.occupied & ~observed_obstacle] = _INFLATED
+    img[out.occupied & imagined] = _IMAGINED_LETHAL
     if out.unknown.value == "occupied":
         img[out.occupied & unknown] = _UNKNOWN_OCCUPIED
+    img[observed_obstacle] = _OBSTACLE
     return img
 
 
@@ -115,8 +127,13 @@ def render_panel(out: PlanOutcome, scale: int = 2) -> np.ndarray:
     entries += [
         ((255, 255, 255), "to inpaint"),
         ((100, 100, 100), "unknown"),
-        (_OBSTACLE, "obstacle"),
-        (_IMAGINED, "imagined obstacle"),
+        (_OBSTACLE, "observed obstacle (wall)"),
+        (_IMAGINED, "imagined: shade = obstacle probability (a cost, not a wall)"),
+    ]
+    if bool((out.occupied & (out.source != CellSource.OBSERVED_OBSTACLE)).any()):
+        entries += [(_INFLATED, "robot footprint (wall)"),
+                    (_IMAGINED_LETHAL, "imagined above lethal confidence (wall)")]
+    entries += [
         (_UNKNOWN_OCCUPIED if as_occupied else _UNKNOWN,
          "unknown, planned as " + ("occupied" if as_occupied else "free")),
         (_PATH, "path"),

@@ -65,8 +65,11 @@ __all__ = [
 ]
 
 FILE_FIELDS: tuple[str, ...] = ("left", "right", "labels", "calib", "scan", "bev")
-VALUE_FIELDS: tuple[str, ...] = ("start", "goal", "unknown", "format", "include", "labels_format")
-INCLUDE_CHOICES: tuple[str, ...] = ("semantic", "probability", "panel")
+VALUE_FIELDS: tuple[str, ...] = (
+    "start", "goal", "unknown", "format", "include", "labels_format", "imagined_cost",
+    "lethal_confidence", "robot_radius", "inflation_radius", "corner_cutting",
+)
+INCLUDE_CHOICES: tuple[str, ...] = ("semantic", "probability", "cost", "panel")
 DEFAULT_CALIB_NAME = "default: KITTI odometry seq 03 intrinsics, ideal velodyne->camera mount"
 
 

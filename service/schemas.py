@@ -5,11 +5,17 @@ velodyne frame (x forward, y left, metres). ``width`` counts cells along x, ``he
 ``origin`` is the corner (x_min, y_min) of cell (0, 0) with identity orientation. Flat ``data``
 is row-major with **row 0 at y_min** (the car's right, bottom-up as ROS draws it):
 ``data[row * width + col]`` is the cell covering x in [x_min + col * res, x_min + (col + 1) *
-res) and y in (y_min + row * res, y_min + (row + 1) * res] (``perception.grid.GridSpec``
-floors from y_max, so a y exactly on a row boundary belongs to the row below it: the sensor at
-y = 0 is in row ``height / 2 - 1``). Decoded layers (``semantic``, ``probability``) and path cells use
-the same (row, col). This is the BEV image order flipped vertically: PNG row r is grid row
-``height - 1 - r`` (the PNG draws forward to the right with the car's left at the top).
+res) and y in [y_min + row * res, y_min + (row + 1) * res), i.e. ``row = floor((y - y_min) /
+res)``, ``col = floor((x - x_min) / res)``; the sensor at y = 0 is in row ``height / 2``. Decoded
+layers (``semantic``, ``probability``, ``source``, ``cost``), path cells, endpoint cells and the
+cells named in error messages use the same (row, col). This is the BEV image order flipped
+vertically: PNG row r is grid row ``height - 1 - r`` (the PNG draws forward to the right with the
+car's left at the top).
+
+Beliefs, not facts: ``occupancy.data`` is 100 only where the planner treats a cell as lethal
+(an observed obstacle, the robot's inflated footprint around one, or an imagined cell above
+``lethal_confidence``), 0 where observed free, ``round(99 * p)`` (0..99) on cells the model
+imagined, p their obstacle probability, and -1 unknown. The ``source`` layer says which.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from pydantic import BaseModel, Field
 
 from perception.grid import GridSpec
 from perception.io import CALIB_KEYS, Calib
+from planning.belief import SOURCE_NAMES, CellSource
 from service.plan import PlanOutcome
 
 __all__ = [
@@ -79,8 +86,11 @@ class OccupancyGrid(BaseModel):
     data: list[int] = Field(
         description=(
             "height x width values, row-major, row 0 = lowest y (ROS order): -1 unknown (no "
-            "class after the unknown policy), 0 free, 100 occupied. The planner treated -1 as "
-            "`planner_unknown`."
+            "class after the unknown policy), 0 observed free, 100 lethal (observed obstacle, "
+            "inflated footprint, or imagined above lethal_confidence), 1..99 imagined cells: "
+            "round(99 * obstacle probability), a cost, never a wall. The planner treated -1 as "
+            "`planner_unknown`. Nav2: load it with the static layer's trinary_costmap: false "
+            "(and lethal_cost_threshold: 100) so imagined cells become scaled costs."
         )
     )
 
@@ -136,6 +146,26 @@ class GridInfo(BaseModel):
     frame: str = "velodyne"
 
 
+class PlannerInfo(BaseModel):
+    imagined: Literal["cost", "none"] = Field(
+        description="'cost': imagined cells were priced, not walls (unknown=inpaint)."
+    )
+    imagined_cost: str | None = Field(
+        description="The cost of an imagined cell, e.g. '1 + 8 * p' (p: obstacle probability)."
+    )
+    lethal_confidence: float | None = Field(
+        description="Imagined cells at least this likely to be obstacles were lethal (null: none)."
+    )
+    robot_radius_m: float
+    inflation_radius_m: float
+    corner_cutting: bool
+    lethal_cells: int = Field(description="Cells the planner could not enter.")
+    imagined_cells: int = Field(description="Cells the model filled.")
+    path_imagined_obstacle_cells: int = Field(
+        description="Path cells that are imagined obstacles (0 when the path avoids them all)."
+    )
+
+
 class PlanResponse(BaseModel):
     """Result of ``POST /plan`` with ``format=json``."""
 
@@ -154,6 +184,22 @@ class PlanResponse(BaseModel):
     semantic_input: EncodedArray | None = Field(
         default=None, description="include=semantic: uint8 train ids before completion."
     )
+    source: EncodedArray = Field(
+        description=(
+            "uint8 per cell, where its state came from: "
+            + ", ".join(f"{k} {v}" for k, v in SOURCE_NAMES.items())
+            + " (unknown = outside the observed hull; imagined cells were filled by the model, "
+            "their argmax class deciding free / obstacle)."
+        )
+    )
+    cost: EncodedArray | None = Field(
+        default=None,
+        description=(
+            "include=cost: float32 per-cell cost the planner used (a move costs its length times "
+            "the mean of its two cells' costs); +inf on lethal cells."
+        ),
+    )
+    planner: PlannerInfo = Field(description="How the path was planned.")
     probability: EncodedArray | None = Field(
         default=None,
         description=(
@@ -219,7 +265,26 @@ def ros_rows(bev: np.ndarray) -> np.ndarray:
 
 def ros_cell(grid: GridSpec, cell: tuple[int, int]) -> tuple[int, int]:
     """BEV (row, col) -> response (row, col)."""
-    return grid.rows - 1 - int(cell[0]), int(cell[1])
+    return grid.ros_cell(cell)
+
+
+def occupancy_values(out: PlanOutcome) -> np.ndarray:
+    """(H, W) int8 in BEV image order: the ``occupancy.data`` values (module notes)."""
+    occ = np.full(out.grid.shape, OCC_FREE, np.int8)
+    occ[out.classes == 0] = OCC_UNKNOWN
+    imagined = (out.source == CellSource.IMAGINED_FREE) | (
+        out.source == CellSource.IMAGINED_OBSTACLE)
+    p = np.nan_to_num(np.asarray(out.obstacle_prob, np.float64), nan=0.5)
+    occ[imagined] = np.clip(np.rint(99.0 * p[imagined]), 0, 99).astype(np.int8)
+    occ[out.occupied] = OCC_OCCUPIED
+    return occ
+
+
+def _trust_text(out: PlanOutcome) -> str | None:
+    t = out.trust
+    if t is None:
+        return None
+    return f"1 + {t.lam:g} * p" if t.kind.value == "linear" else f"1 + {t.lam:g} * -log(1 - p)"
 
 
 def encode_array(bev: np.ndarray, dtype: str) -> EncodedArray:
@@ -238,9 +303,24 @@ def build_response(
 ) -> PlanResponse:
     """``PlanOutcome`` -> ``PlanResponse`` (layers in ROS order; ``include`` picks extras)."""
     g = out.grid
-    occ = np.full(g.shape, OCC_FREE, np.int8)
-    occ[out.classes == 0] = OCC_UNKNOWN
-    occ[out.occupied & (out.classes > 0)] = OCC_OCCUPIED
+    occ = occupancy_values(out)
+    imagined = (out.source == CellSource.IMAGINED_FREE) | (
+        out.source == CellSource.IMAGINED_OBSTACLE)
+    on_path = 0
+    if out.path is not None:
+        on_path = int(sum(out.source[c] == CellSource.IMAGINED_OBSTACLE for c in out.path))
+    cost = np.where(out.occupied, np.inf, out.cost).astype(np.float32)
+    planner = PlannerInfo(
+        imagined="cost" if out.trust is not None else "none",
+        imagined_cost=_trust_text(out),
+        lethal_confidence=None if out.trust is None else out.trust.lethal_p,
+        robot_radius_m=out.footprint.robot_radius_m,
+        inflation_radius_m=out.footprint.inflation_radius_m,
+        corner_cutting=out.corner_cutting,
+        lethal_cells=int(out.occupied.sum()),
+        imagined_cells=int(imagined.sum()),
+        path_imagined_obstacle_cells=on_path,
+    )
     planner_unknown = "occupied" if out.unknown.value == "occupied" else "free"
     path = None
     if out.path is not None:
@@ -268,6 +348,9 @@ def build_response(
             ),
             data=ros_rows(occ).reshape(-1).tolist(),
         ),
+        source=encode_array(out.source, "uint8"),
+        cost=encode_array(cost, "float32") if "cost" in include else None,
+        planner=planner,
         semantic=encode_array(out.classes, "uint8") if "semantic" in include else None,
         semantic_input=encode_array(out.input_classes, "uint8") if "semantic" in include else None,
         probability=encode_array(out.obstacle_prob, "float32")

@@ -1,4 +1,5 @@
-"""``imagine train``, ``imagine eval-inpaint``, ``imagine tune-fusion`` and ``imagine inpaint``."""
+"""``imagine train``, ``imagine eval-inpaint``, ``imagine tune-fusion``, ``imagine calibrate`` and
+``imagine inpaint``."""
 
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _register_train(subparsers)
     _register_eval(subparsers)
     _register_tune_fusion(subparsers)
+    _register_calibrate(subparsers)
     _register_inpaint(subparsers)
 
 
@@ -308,6 +310,101 @@ def _run_tune_fusion(args: argparse.Namespace) -> int:
     save_export(args.out, model, config, meta)
     chosen = "none (the network alone is best)" if fusion is None else str(fusion.to_dict())
     print(f"fusion: {chosen}; wrote {args.out}")
+    return 0
+
+
+def _register_calibrate(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "calibrate",
+        help="calibrate the obstacle probability (Platt scaling) on validation pairs",
+        description="Fit p_cal = sigmoid(a * logit(p) + b) to the imagined cells' obstacle "
+        "probability on validation pairs, write a copy of the weights that carries it "
+        "(Inpainter applies it), and report reliability (ECE, diagram) before and after on "
+        "the --eval folders (e.g. the test sequence of the lidar pairs and of stereo pairs).",
+    )
+    p.add_argument("--weights", required=True, help="inpainting weights (export)")
+    p.add_argument("--data", required=True, help="pair directory (DIR/XX/NNNNNN.npz)")
+    p.add_argument(
+        "--sequences", nargs="+", required=True, help="validation sequences (never the test one)"
+    )
+    p.add_argument("--out", required=True, help="weights file to write (with the calibration)")
+    p.add_argument(
+        "--eval", nargs="+", default=[], metavar="NAME=DIR:SEQ",
+        help="reliability reports, e.g. lidar=data/pairs2:10 stereo=runs/repro/stereo_pairs:10",
+    )
+    p.add_argument("--report", default=None, metavar="DIR",
+                   help="folder for reliability.json and reliability_NAME.png")
+    p.add_argument(
+        "--target", choices=("world", "voxel"), default="voxel",
+        help="truth the outcomes come from (default voxel, the method's metric)",
+    )
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
+    p.add_argument("--seed", type=int, default=0, help="seed of the cell subsample")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_calibrate)
+
+
+def _parse_eval(text: str) -> tuple[str, Path, tuple[str, ...]]:
+    name, sep, rest = text.partition("=")
+    folder, sep2, seqs = rest.rpartition(":")
+    if not sep or not sep2 or not name or not folder:
+        raise ValueError(f"--eval {text!r}: expected NAME=DIR:SEQ[,SEQ]")
+    return name, Path(folder), _sequences([seqs])
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from perception.atomic import atomic_write_json
+    from perception.inpainting.calibration import (
+        collect_outcomes,
+        fit_platt,
+        reliability,
+        reliability_png,
+    )
+    from perception.inpainting.checkpoint import load_export, save_export
+    from perception.inpainting.data import find_pairs
+    from perception.inpainting.infer import Inpainter
+
+    seqs = _sequences(args.sequences)
+    evals = [_parse_eval(t) for t in args.eval]
+    if "10" in seqs:
+        raise ValueError("--sequences must not include the test sequence 10")
+    files = find_pairs(args.data, seqs)
+    if not files:
+        raise ValueError(f"{args.data}: no pairs in sequences {' '.join(seqs)}")
+    if Path(args.out).resolve() == Path(args.weights).resolve():
+        raise ValueError("--out must differ from --weights (the input is left untouched)")
+    inp = Inpainter.load(args.weights, threads=args.threads)
+    inp.calibration = None  # fit on the raw probability
+    progress = not args.no_progress
+    p, y = collect_outcomes(files, inp, args.target, progress, seed=args.seed)
+    cal = fit_platt(p, y, seed=args.seed)
+    fit_rel = (reliability(p, y), reliability(cal.apply(p), y))
+    print(f"calibration on {len(files)} pairs ({p.size} cells): a = {cal.a:.4f}, b = {cal.b:.4f}; "
+          f"ECE {100 * fit_rel[0]['ece']:.2f} % -> {100 * fit_rel[1]['ece']:.2f} %")
+    model, config, meta = load_export(args.weights)
+    meta = {k: v for k, v in meta.items() if k != "calibration"}
+    meta["calibration"] = {**cal.to_dict(), "fitted_on": list(seqs), "target": args.target,
+                           "pairs": len(files), "cells": int(p.size)}
+    save_export(args.out, model, config, meta)
+    report: dict = {"calibration": meta["calibration"], "weights": str(args.weights),
+                    "fit": {"raw": fit_rel[0], "calibrated": fit_rel[1]}, "eval": {}}
+    for name, folder, eseqs in evals:
+        efiles = find_pairs(folder, eseqs)
+        if not efiles:
+            raise ValueError(f"--eval {name}: no pairs in {folder} sequences {' '.join(eseqs)}")
+        ep, ey = collect_outcomes(efiles, inp, args.target, progress, seed=args.seed)
+        raw, calibrated = reliability(ep, ey), reliability(cal.apply(ep), ey)
+        report["eval"][name] = {"pairs": len(efiles), "sequences": list(eseqs),
+                                "raw": raw, "calibrated": calibrated}
+        print(f"{name}: {len(efiles)} pairs, {ep.size} cells: ECE "
+              f"{100 * raw['ece']:.2f} % raw -> {100 * calibrated['ece']:.2f} % calibrated")
+        if args.report:
+            reliability_png({"raw": raw, "calibrated": calibrated},
+                            Path(args.report) / f"reliability_{name}.png",
+                            f"obstacle probability, {name} input, sequence {','.join(eseqs)}")
+    if args.report:
+        atomic_write_json(Path(args.report) / "reliability.json", report)
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from perception.inpainting.calibration import Calibration
 from perception.inpainting.checkpoint import load_export
 from perception.inpainting.config import InpaintConfig
 from perception.inpainting.fusion import NearestFusion, fuse_nearest, fused_decision
@@ -89,6 +90,9 @@ class Inpainter:
         self.pool_factor = int(self.meta.get("pool_factor", 2))
         self.fusion: NearestFusion | None = NearestFusion.from_meta(self.meta)
         """Fine-resolution fusion applied by ``__call__`` (None: off); set None to disable."""
+        self.calibration: Calibration | None = Calibration.from_meta(self.meta)
+        """Platt scaling of the imagined cells' obstacle probability (``imagine calibrate``;
+        None: the network's raw probability); set None to disable."""
 
     @classmethod
     def load(
@@ -209,6 +213,8 @@ class Inpainter:
             obst = upsample(obst_c.astype(np.float32), k)[:h, :w]
         out = np.where(known, classes, np.where(hole, filled, 0)).astype(np.uint8)
         obst = np.clip(obst, 0.0, 1.0).astype(np.float32, copy=True)
+        if self.calibration is not None:
+            obst[hole] = self.calibration.apply(obst[hole])
         obst[known] = OBSTACLE_TRAIN[classes[known]].astype(np.float32)
         obst[outside] = np.nan
         if probs is not None:

@@ -16,7 +16,7 @@ from perception.labels import OBSTACLE_TRAIN
 from perception.render import render_bev, write_png
 from planning.evaluate import MapSummary, Stat, draw_paths, markdown_table
 from planning.results.stats import fmt_ci
-from planning.results.study import BASELINE, COLUMNS, GT, OURS, PROBABILISTIC
+from planning.results.study import ARGMAX, BASELINE, COLUMNS, GT, OURS
 from planning.simulate import Outcome, TrialResult
 from planning.trials import StartMode, Trial, TrialSet
 
@@ -41,7 +41,7 @@ FIG4 = "reproduction_fig4.png"
 FIG5 = "reproduction_fig5.png"
 FIG4_COLUMNS = ("lidar input", "inpainted", "ground truth")
 FIG4_COLUMNS_STEREO = ("lidar input", "inpainted", "stereo input", "inpainted", "ground truth")
-FIG5_COLUMNS = (BASELINE, OURS, PROBABILISTIC, GT)
+FIG5_COLUMNS = (BASELINE, OURS, ARGMAX, GT)
 _MODE_TITLE = {"fixed": "fixed start", "random": "random start", "both": "both start modes"}
 
 _OBST_RGB = (40, 40, 40)
@@ -246,8 +246,11 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
                      else "the voxel ground truth (`target`)" for g in doc["test"]["planning_gt"])
         + "; unknown ground-truth cells count as free. Path steps are moves (the method counted "
         "visited cells, moves + 1). Columns: `input` = the lidar BEV with unknown = free (the "
-        "baseline), `inpainted` = the network's argmax map (ours), `nearest` = nearest-label "
-        "fill, `probabilistic` = planning on the network's obstacle probability (below), `GT`.",
+        "baseline), `inpainted` = ours, the trust-aware planner on the network's belief (only "
+        "observed obstacles are walls; an imagined cell costs more the likelier it is an "
+        "obstacle, see *Trust-aware planning* below), `argmax` = the network's argmax map with "
+        "imagined obstacles as walls (the method's column), `nearest` = nearest-label fill "
+        "(walls), `GT`.",
         "",
         "### Inpainting (lidar input)",
         "",
@@ -316,15 +319,19 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
             lines += [markdown_table(summ, title).replace("### ", "#### ", 1)]
 
     lam = doc["lambda"]
+    lethal = s.get("lethal_p")
     lines += [
-        "### Probabilistic fill",
+        "### Trust-aware planning",
         "",
-        f"Cells with obstacle probability p >= {s['p_block']:g} are blocked (observed "
-        "obstacles have p = 1); every other cell costs 1 + lambda * p per unit of move length "
-        "(observed free cells p = 0; cells outside the hull cost 1, unknown = free as in the "
-        "other columns). Sensing resets seen free cells to cost 1; replanning triggers as for the "
-        "other columns (a believed obstacle on the path). "
-        f"lambda = {lam['chosen']:g} ({lam['source']}).",
+        "Ours (`inpainted`): observed obstacles are lethal"
+        + (f", and imagined cells with obstacle probability p >= {lethal:g}" if lethal else
+           "; imagined cells never are")
+        + ". An imagined cell costs 1 + lambda * p (linear) or 1 + lambda * -log(1 - p) "
+        "(log-odds) per unit of move length; observed free cells and cells outside the hull cost "
+        "1. So whenever the baseline's map has a path, ours has one. Sensing resets seen free "
+        "cells to cost 1 and makes seen obstacles lethal; replanning triggers as for the other "
+        "columns (a lethal cell on the path). "
+        f"Cost model: {lam['chosen']} ({lam['source']}).",
         "",
     ]
     if lam["means"]:
@@ -332,9 +339,9 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
         lines += [
             f"Search on {n} training scenes (the same quantile rule on sequences 00-09), "
             f"{s['train_trials']} trials per start mode: mean over scenes of the path steps over "
-            "trials reached under every lambda.",
+            "trials reached under every candidate.",
             "",
-            "| lambda | " + " | ".join(lam["means"]) + " |",
+            "| cost model | " + " | ".join(lam["means"]) + " |",
             "|---|" + "---:|" * len(lam["means"]),
             "| path steps | " + " | ".join(f"{v:.2f}" for v in lam["means"].values()) + " |",
             "",
@@ -360,7 +367,8 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
             "",
             "Figure 5: one fixed-start trial per showcase scene (the trial reached on every "
             "map whose baseline drive is longest relative to the GT drive), driven on the "
-            "input, inpainted, probabilistic and GT beliefs: blue the driven path, red the "
+            "input, inpainted (trust-aware: only its lethal cells are drawn), argmax and GT "
+            "beliefs: blue the driven path, red the "
             "obstacles discovered while driving, green the start, magenta the goal.",
             "",
         ]

@@ -9,7 +9,7 @@ Output folder (``--out``)::
     img/reproduction_fig4.png       the method's Figure 4 (inputs, inpainted, GT; 3 scenes)
     img/reproduction_fig5.png       the method's Figure 5 (one trial's drives, 3 scenes)
     inpainting_lidar.json           inpainting scores (cached)
-    lambda_search.json              the probabilistic fill's lambda search (cached)
+    lambda_search.json              the trust cost model search (cached)
     scenes/lidar/XX_NNNNNN.json     one scene's trials and per-trial records (cached)
     cache/inpaint/VERSION/KIND/XX/NNNNNN.npz    the network's output per frame (cached)
     stereo_pairs/XX/NNNNNN.npz      stereo BEV pairs (--sk-root; cached)
@@ -43,9 +43,10 @@ from perception.atomic import atomic_save_npz, atomic_write_json, atomic_write_t
 from perception.inpainting.data import load_pair
 from perception.inpainting.evaluate import default_fills, evaluate_pairs
 from perception.inpainting.infer import DEFAULT_WEIGHTS, Inpainter
+from planning.belief import CostKind, TrustConfig
 from planning.evaluate import summarize
 from planning.grid import UnknownPolicy, downsample_occupied, obstacle_grid
-from planning.probabilistic import DEFAULT_LAMBDAS, ProbConfig, choose_lambda
+from planning.probabilistic import DEFAULT_LAMBDAS, choose_lambda
 from planning.results import report
 from planning.results.scenes import (
     BUCKETS,
@@ -69,6 +70,7 @@ from planning.results.study import (
     run_lambda_scene,
     run_scene,
     scene_seed,
+    trust_label,
 )
 from planning.simulate import SimConfig
 
@@ -97,7 +99,8 @@ class ReproConfig:
     train_trials: int = 20
     lambdas: tuple[float, ...] = DEFAULT_LAMBDAS
     lam: float | None = None  # fixed lambda: no search
-    p_block: float = 0.9
+    cost_kinds: tuple[str, ...] = ("linear",)  # trust cost forms searched (planning.belief)
+    lethal_p: float | None = None  # imagined cells this likely are lethal too (None: never)
     plan_factor: int = 1  # planning grid = map grid pooled by this (1: 0.2 m, 2: 0.4 m)
     # What the robot drives over: "voxel" = the voxel ground truth accumulated over the
     # sequence, unknown = free (the method's protocol: SemanticKITTI's voxel BEV was its
@@ -125,9 +128,10 @@ class ReproConfig:
             raise ValueError(f"eval_pairs must be >= 0, got {self.eval_pairs}")
         if not self.lambdas and self.lam is None:
             raise ValueError("give at least one lambda to search, or a fixed lambda")
-        ProbConfig(self.lam if self.lam is not None else 1.0, self.p_block)  # validates
-        for lam in self.lambdas:
-            ProbConfig(lam, self.p_block)
+        if not self.cost_kinds:
+            raise ValueError("give at least one cost kind (linear, logodds)")
+        for t in self.candidates():  # validates
+            TrustConfig(t.lam, t.kind, self.lethal_p)
         if not self.sigma > 0:
             raise ValueError(f"sigma must be > 0, got {self.sigma}")
         if self.planning_truth not in ("world", "voxel"):
@@ -136,6 +140,17 @@ class ReproConfig:
         if self.stereo_labels not in ("segmenter", "oracle"):
             raise ValueError(
                 f"stereo labels must be 'segmenter' or 'oracle', got {self.stereo_labels!r}")
+
+    def candidates(self) -> tuple[TrustConfig, ...]:
+        """The trust cost models searched on training scenes (or the one fixed by ``lam``)."""
+        lams = (self.lam,) if self.lam is not None else self.lambdas
+        return tuple(TrustConfig(float(lam), CostKind(k), self.lethal_p)
+                     for k in self.cost_kinds for lam in lams)
+
+    def trust_of(self, label: str) -> TrustConfig:
+        """A search label (``linear:8``) -> its TrustConfig."""
+        kind, _, lam = label.partition(":")
+        return TrustConfig(float(lam), CostKind(kind), self.lethal_p)
 
     @classmethod
     def quick_defaults(cls) -> dict[str, Any]:
@@ -292,9 +307,11 @@ def _plan_gt(path: Path, truth: str = "world") -> tuple[np.ndarray, str]:
 def _lambda_search(
     cfg: ReproConfig, train: list[Frame], cache: InpaintCache
 ) -> dict:
-    """Choose lambda on training scenes (cached in OUT/lambda_search.json)."""
-    if cfg.lam is not None:
-        return {"chosen": float(cfg.lam), "source": "given (--lambda)", "means": {},
+    """Choose the trust cost model (kind and lambda) on training scenes (cached in
+    OUT/lambda_search.json)."""
+    cands = cfg.candidates()
+    if len(cands) == 1:
+        return {"chosen": trust_label(cands[0]), "source": "given (--lambda)", "means": {},
                 "scenes": []}
     chosen = select_scenes(train, cfg.train_scenes)
     if not chosen:
@@ -302,9 +319,9 @@ def _lambda_search(
             f"{cfg.data}: no training pairs (sequences 00-09) to choose lambda on; "
             "pass --lambda to fix it"
         )
-    key = _key({"v": 1, "weights": cache.inpainter.version, "lambdas": list(cfg.lambdas),
-                "truth": cfg.planning_truth,
-                "p_block": cfg.p_block, "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
+    key = _key({"v": 2, "weights": cache.inpainter.version, "cands": [trust_label(t) for t in
+                cands], "lethal_p": cfg.lethal_p, "truth": cfg.planning_truth,
+                "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
                 "trials": cfg.train_trials, "seed": cfg.seed, "sigma": cfg.sigma,
                 "scenes": [f.key for f in chosen]})
     path = cfg.out / "lambda_search.json"
@@ -316,18 +333,18 @@ def _lambda_search(
         def build() -> LambdaJob:
             inp, mask, _ = load_pair(f.path, "voxel")
             gt_classes, _ = _plan_gt(f.path, cfg.planning_truth)
-            _, prob, _ = cache.get("lidar", f, inp, mask)
+            done, prob, _ = cache.get("lidar", f, inp, mask)
             gt = downsample_occupied(obstacle_grid(gt_classes, UnknownPolicy.FREE),
                                      cfg.plan_factor)
-            return LambdaJob(f.key, prob, gt, tuple(float(x) for x in cfg.lambdas), cfg.p_block,
-                             cfg.plan_factor, cfg.train_trials,
-                             scene_seed(cfg.seed, f.sequence, f.frame), cfg.sigma, cfg.sim)
+            return LambdaJob(f.key, inp, done, prob, gt, cands, cfg.plan_factor,
+                             cfg.train_trials, scene_seed(cfg.seed, f.sequence, f.frame),
+                             cfg.sigma, cfg.sim)
         return build
 
     per_scene = dict(_pool_map(run_lambda_scene, ((f.key, make(f)) for f in chosen), cfg.jobs,
                                len(chosen), "lambda search", cfg.progress))
-    scores = [{float(k): v for k, v in per_scene[f.key]["scores"].items()} for f in chosen]
-    best, means = choose_lambda(scores)
+    scores = [dict(per_scene[f.key]["scores"].items()) for f in chosen]
+    best, means = choose_lambda(scores)  # type: ignore[arg-type]
     result = {
         "chosen": best,
         "source": "search on training scenes",
@@ -339,14 +356,14 @@ def _lambda_search(
 
 
 def _planning(
-    cfg: ReproConfig, kind: str, selected: list[Frame], cache: InpaintCache, lam: float
+    cfg: ReproConfig, kind: str, selected: list[Frame], cache: InpaintCache, lam: str
 ) -> tuple[dict[str, dict], int]:
     """Run (or load) every selected scene's study -> ({frame key: scene document}, number of
-    scenes computed in this run)."""
-    prob = ProbConfig(lam, cfg.p_block)
-    key = _key({"v": 1, "weights": cache.inpainter.version, "kind": kind, "lam": lam,
+    scenes computed in this run). ``lam``: the chosen trust cost model's label."""
+    prob = cfg.trust_of(lam)
+    key = _key({"v": 2, "weights": cache.inpainter.version, "kind": kind, "lam": lam,
                 "truth": cfg.planning_truth,
-                "p_block": cfg.p_block, "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
+                "lethal_p": cfg.lethal_p, "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
                 "trials": cfg.trials, "seed": cfg.seed, "sigma": cfg.sigma})
     folder = cfg.out / "scenes" / kind
     docs: dict[str, dict] = {}
@@ -398,7 +415,8 @@ def _aggregates(cfg: ReproConfig, docs: dict[str, dict], buckets: dict[str, str]
                 else docs[k]["records"][mode]
                 for k in keys
             ]
-            out[mode] = aggregate(recs, COLUMNS, BASELINE, GT, boot=cfg.boot, seed=cfg.seed)
+            out[mode] = aggregate(recs, COLUMNS, BASELINE, GT, boot=cfg.boot, seed=cfg.seed,
+                                  ours=OURS)
         return out
 
     keys = list(docs)
@@ -407,7 +425,7 @@ def _aggregates(cfg: ReproConfig, docs: dict[str, dict], buckets: dict[str, str]
                   if any(buckets[k] == b for k in keys)}
     targets = check_targets({m: overall[m] for m in MODES},
                             {b: {m: a[m] for m in MODES} for b, a in per_bucket.items()},
-                            OURS, BASELINE, Targets())
+                            OURS, BASELINE, Targets.for_truth(cfg.planning_truth))
     return {"overall": overall, "buckets": per_bucket, "targets": targets}
 
 
@@ -429,7 +447,7 @@ def _planning_doc(
 
 def _stereo_study(
     cfg: ReproConfig, test: list[Frame], selected: list[Frame], buckets: dict[str, str],
-    cache: InpaintCache, lam: float,
+    cache: InpaintCache, lam: str,
 ) -> tuple[dict, dict | None, dict | None, dict[str, Frame]]:
     """-> (stereo status, inpainting scores, planning document, stereo frames by key); the
     last three empty when stereo does not run. Planning uses the frames the lidar study chose
@@ -467,13 +485,13 @@ def _stereo_study(
 
 def _figures(
     cfg: ReproConfig, selected: list[Frame], docs: dict[str, dict], cache: InpaintCache,
-    lam: float, img_dir: Path, stereo: dict[str, Frame],
+    lam: str, img_dir: Path, stereo: dict[str, Frame],
 ) -> dict[str, str]:
     """Figure 4 and Figure 5 for the showcase scenes -> {figure: file name}. Figure 4 gets the
     stereo columns when every showcase scene has a stereo pair."""
     shows = showcase(selected)
     with_stereo = bool(stereo) and all(f.key in stereo for f in shows.values())
-    prob = ProbConfig(lam, cfg.p_block)
+    prob = cfg.trust_of(lam)
     fig4_rows: list[list[np.ndarray]] = []
     fig5_rows: list[list[np.ndarray]] = []
     for f in shows.values():
@@ -535,7 +553,7 @@ def reproduce(cfg: ReproConfig) -> dict:
 
     t0 = time.perf_counter()
     lam_doc = _lambda_search(cfg, train, cache)
-    lam = float(lam_doc["chosen"])
+    lam = str(lam_doc["chosen"])
     timing["lambda search"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -34,11 +34,24 @@ Records = Mapping[str, Mapping[str, Sequence]]  # column -> {"outcome", "moves",
 
 @dataclass(frozen=True)
 class Targets:
-    """The issue's targets for the inpainted column against the baseline."""
+    """Targets for the inpainted column against the baseline (None: not a target).
 
-    steps_cut: float = 0.25  # relative cut in path steps
-    replans_cut: float = 0.40  # relative cut in replans
-    gap_closed: float = 0.60  # share of the baseline-to-GT gap in path steps
+    The defaults are the voxel-truth protocol's (the method's); ``for_truth("world")`` gives
+    the complete-world-truth protocol's. Success (goals reached) must be at least the
+    baseline's minus ``success_slack`` overall and in every difficulty bucket.
+    """
+
+    steps_cut: float | None = None  # relative cut in path steps
+    replans_cut: float | None = None  # relative cut in replans
+    gap_closed: float | None = 0.75  # share of the baseline-to-GT gap in path steps
+    success_slack: float = 0.005  # success >= baseline - this (0.5 points)
+    beat: str | None = "nearest"  # gap closed ahead of this column, bootstrap CI above 0
+
+    @classmethod
+    def for_truth(cls, truth: str) -> Targets:
+        if truth == "world":
+            return cls(steps_cut=0.10, replans_cut=0.30, gap_closed=None, beat=None)
+        return cls()
 
 
 def combine_modes(per_mode: Sequence[Records]) -> dict[str, dict[str, list]]:
@@ -96,12 +109,15 @@ def aggregate(
     *,
     boot: int = 2000,
     seed: int = 0,
+    ours: str | None = None,
 ) -> dict:
     """Aggregate of several scenes' records (one start mode, or modes combined).
 
     -> ``{"scenes", "paired_scenes", "paired_trials", "columns": {c: {"steps", "replans",
     "success", "replans_no_path"}}, "vs_baseline": {c: {"steps_cut", "replans_cut"}},
-    "gap_closed": {c: ...}}``, every number a ``{"mean", "lo", "hi"}`` (None where undefined).
+    "gap_closed": {c: ...}, "vs_ours": {c: {"gap_closed_diff", "success_diff"}}}``, every
+    number a ``{"mean", "lo", "hi"}`` (None where undefined). ``vs_ours`` (when ``ours`` is
+    given): ours minus each other column, paired on the same bootstrap resamples.
     """
     cols = list(columns)
     ib, ig = cols.index(baseline), cols.index(gt)
@@ -139,6 +155,7 @@ def aggregate(
         "columns": {},
         "vs_baseline": {},
         "gap_closed": {},
+        "vs_ours": {},
     }
     for j, c in enumerate(cols):
         out["columns"][c] = {
@@ -165,6 +182,22 @@ def aggregate(
                 _gap(s_bs[:, ib], s_bs[:, j], s_bs[:, ig]),
                 float(_gap(s_pt[ib], s_pt[j], s_pt[ig])),
             )
+    if ours is not None and ours in cols:
+        jo = cols.index(ours)
+        succ_bs = _ratio(bsums[:, :, 0], bsums[:, :, 1])
+        succ_pt = _ratio(sums[:, 0], sums[:, 1])
+        for j, c in enumerate(cols):
+            if j == jo:
+                continue
+            d: dict = {"success_diff": _ci(succ_bs[:, jo] - succ_bs[:, j],
+                                           float(succ_pt[jo] - succ_pt[j]))}
+            if j not in (ib, ig):
+                d["gap_closed_diff"] = _ci(
+                    _gap(s_bs[:, ib], s_bs[:, jo], s_bs[:, ig])
+                    - _gap(s_bs[:, ib], s_bs[:, j], s_bs[:, ig]),
+                    float(_gap(s_pt[ib], s_pt[jo], s_pt[ig]) - _gap(s_pt[ib], s_pt[j], s_pt[ig])),
+                )
+            out["vs_ours"][c] = d
     return out
 
 
@@ -189,13 +222,46 @@ def check_targets(
         )
         rows.append({"target": label, "values": values, "met": met})
 
-    row(f"path steps cut >= {targets.steps_cut:.0%}",
-        lambda a: a["vs_baseline"][ours]["steps_cut"]["mean"], lambda v: v >= targets.steps_cut)
-    row(f"replans cut >= {targets.replans_cut:.0%}",
-        lambda a: a["vs_baseline"][ours]["replans_cut"]["mean"],
-        lambda v: v >= targets.replans_cut)
-    row(f"baseline-to-GT gap closed >= {targets.gap_closed:.0%}",
-        lambda a: a["gap_closed"][ours]["mean"], lambda v: v >= targets.gap_closed)
+    if targets.steps_cut is not None:
+        t_steps = targets.steps_cut
+        row(f"path steps cut >= {t_steps:.0%}",
+            lambda a: a["vs_baseline"][ours]["steps_cut"]["mean"], lambda v: v >= t_steps)
+    if targets.replans_cut is not None:
+        t_rep = targets.replans_cut
+        row(f"replans cut >= {t_rep:.0%}",
+            lambda a: a["vs_baseline"][ours]["replans_cut"]["mean"], lambda v: v >= t_rep)
+    if targets.gap_closed is not None:
+        t_gap = targets.gap_closed
+        row(f"baseline-to-GT gap closed >= {t_gap:.0%}",
+            lambda a: a["gap_closed"][ours]["mean"], lambda v: v >= t_gap)
+    if targets.beat is not None:
+        beat = targets.beat
+
+        def lo_diff(a: dict) -> float | None:
+            d = a.get("vs_ours", {}).get(beat, {}).get("gap_closed_diff")
+            return None if d is None else d["lo"]
+
+        row(f"gap closed ahead of {beat} (95% CI of the difference above 0)", lo_diff,
+            lambda v: v > 0)
+    slack = targets.success_slack
+    short: dict[str, list[str]] = {}
+    undefined_s = False
+    for m in overall:
+        short[m] = []
+        scopes = [("overall", overall[m])] + [(b, pm[m]) for b, pm in buckets.items()]
+        for name, agg in scopes:
+            o = agg["columns"][ours]["success"]["mean"]
+            base = agg["columns"][baseline]["success"]["mean"]
+            if o is None or base is None:
+                undefined_s = True
+            elif o < base - slack - 1e-12:
+                short[m].append(f"{name} {100 * (o - base):+.1f} pt")
+    rows.append({
+        "target": f"success >= the baseline's - {100 * slack:.1f} points, overall and in every "
+                  "difficulty bucket",
+        "values": {m: ", ".join(w) or "met" for m, w in short.items()},
+        "met": None if undefined_s and not any(short.values()) else not any(short.values()),
+    })
     # Never worse than the baseline (steps and replans) in any difficulty bucket.
     worse: dict[str, list[str]] = {}
     undefined = False

@@ -4,10 +4,12 @@ A scene's maps, all brought to the planning grid (the map grid pooled by ``facto
 cell is occupied if any fine cell is):
 
 * ``input``: the sensor's BEV with unknown = free (the optimistic baseline);
-* ``inpainted``: the network's argmax map (ours, the method's column);
-* ``nearest``: the nearest-label fill of the mask (``perception.inpainting.baselines``);
-* ``probabilistic``: blocked where the obstacle probability >= p_block, else costed
-  (``planning.probabilistic``);
+* ``inpainted``: ours, the trust-aware belief (``planning.belief``): only observed obstacles
+  are lethal, every imagined cell costs ``1 + lam * p`` (its obstacle probability), so it is
+  never walled in where the baseline is not;
+* ``argmax``: the network's argmax map with every imagined obstacle a wall (the method's
+  column, kept as the ablation);
+* ``nearest``: the nearest-label fill of the mask (``perception.inpainting.baselines``), walls;
 * ``GT``: the ground truth, unknown = free (the robot drives over it).
 
 Unknown cells outside the hull are free on every map. Trials (per start mode) are sampled on
@@ -23,8 +25,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.inpainting.baselines import nearest_fill
+from planning.belief import TrustConfig, cell_sources, trust_costs
 from planning.grid import UnknownPolicy, downsample_occupied, obstacle_grid
-from planning.probabilistic import ProbConfig, cost_map, lambda_score, pool_cost, simulate_lambdas
+from planning.probabilistic import lambda_score, pool_cost
 from planning.simulate import Outcome, SimConfig, TrialResult, simulate
 from planning.trials import StartMode, TrialSet, common_free, sample_trials, sensor_cell
 
@@ -33,7 +36,8 @@ __all__ = [
     "BASELINE",
     "OURS",
     "GT",
-    "PROBABILISTIC",
+    "ARGMAX",
+    "NEAREST",
     "SceneMaps",
     "SceneJob",
     "LambdaJob",
@@ -44,8 +48,8 @@ __all__ = [
     "records_to_results",
 ]
 
-BASELINE, OURS, NEAREST, PROBABILISTIC, GT = "input", "inpainted", "nearest", "probabilistic", "GT"
-COLUMNS: tuple[str, ...] = (BASELINE, OURS, NEAREST, PROBABILISTIC, GT)
+BASELINE, OURS, ARGMAX, NEAREST, GT = "input", "inpainted", "argmax", "nearest", "GT"
+COLUMNS: tuple[str, ...] = (BASELINE, OURS, ARGMAX, NEAREST, GT)
 MODES: tuple[StartMode, ...] = (StartMode.FIXED, StartMode.RANDOM)
 
 
@@ -67,13 +71,25 @@ class SceneMaps:
         return self.beliefs[GT]
 
 
+def trust_belief(
+    classes: np.ndarray,
+    inpainted: np.ndarray,
+    obstacle_prob: np.ndarray,
+    trust: TrustConfig,
+    factor: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The trust-aware belief on the planning grid: (lethal (h, w) bool, cost (h, w) float)."""
+    lethal, cost = trust_costs(cell_sources(classes, inpainted), obstacle_prob, trust)
+    return pool_cost(lethal, cost, factor)
+
+
 def build_maps(
     classes: np.ndarray,
     mask: np.ndarray,
     inpainted: np.ndarray,
     obstacle_prob: np.ndarray,
     gt_classes: np.ndarray,
-    prob: ProbConfig,
+    trust: TrustConfig,
     factor: int = 1,
 ) -> SceneMaps:
     """The five columns of one scene from its map-resolution arrays (all (H, W)): the input's
@@ -83,16 +99,16 @@ def build_maps(
     def grid(c: np.ndarray) -> np.ndarray:
         return downsample_occupied(obstacle_grid(c, free), factor)
 
-    blocked, cost = pool_cost(*cost_map(obstacle_prob, prob), factor)
+    lethal, cost = trust_belief(classes, inpainted, obstacle_prob, trust, factor)
     return SceneMaps(
         beliefs={
             BASELINE: grid(classes),
-            OURS: grid(inpainted),
+            OURS: lethal,
+            ARGMAX: grid(inpainted),
             NEAREST: grid(nearest_fill(classes, mask)),
-            PROBABILISTIC: blocked,
             GT: grid(gt_classes),
         },
-        costs={PROBABILISTIC: cost},
+        costs={OURS: cost},
     )
 
 
@@ -184,14 +200,15 @@ def records_to_results(records: Mapping[str, Sequence]) -> list[TrialResult]:
 
 @dataclass(frozen=True, eq=False)
 class LambdaJob:
-    """One training scene of the lambda search (picklable). ``obstacle_prob`` is at the map
-    resolution, ``gt`` (bool) on the planning grid."""
+    """One training scene of the lambda search (picklable). ``classes`` / ``inpainted`` /
+    ``obstacle_prob`` are at the map resolution, ``gt`` (bool) on the planning grid."""
 
     key: str
+    classes: np.ndarray
+    inpainted: np.ndarray
     obstacle_prob: np.ndarray
     gt: np.ndarray
-    lambdas: tuple[float, ...]
-    p_block: float
+    trusts: tuple[TrustConfig, ...]
     factor: int
     trials: int
     seed: int
@@ -199,26 +216,38 @@ class LambdaJob:
     config: SimConfig
 
 
-def run_lambda_scene(job: LambdaJob) -> dict:
-    """Every lambda on one training scene -> ``{"scores": {lam: mean moves | None},
-    "reached": {lam: count}, "replans": {lam: mean over reached | None}, "trials": n}``.
+def trust_label(t: TrustConfig) -> str:
+    """A candidate's key in the search tables: ``linear:8`` or ``logodds:2``."""
+    return f"{t.kind.value}:{t.lam:g}"
 
-    Trials are sampled on the cells free on the blocked grid (the same for every lambda) and
-    the GT."""
-    blocked, _ = pool_cost(*cost_map(job.obstacle_prob, ProbConfig(1.0, job.p_block)), job.factor)
-    sets = _trial_sets(common_free([blocked, job.gt]), job.trials, job.seed, job.sigma)
-    results = simulate_lambdas(
-        job.obstacle_prob, job.gt, sets, job.lambdas, job.p_block, job.config, job.factor
-    )
-    scores = lambda_score(results)
+
+def run_lambda_scene(job: LambdaJob) -> dict:
+    """Every candidate cost model on one training scene -> ``{"scores": {label: mean moves |
+    None}, "reached": {label: count}, "replans": {label: mean over reached | None},
+    "trials": n}`` (labels from ``trust_label``).
+
+    Trials are sampled on the cells free on the lethal grid (the same for every candidate: only
+    observed obstacles are lethal) and the GT."""
+    lethal, _ = trust_belief(job.classes, job.inpainted, job.obstacle_prob, job.trusts[0],
+                             job.factor)
+    sets = _trial_sets(common_free([lethal, job.gt]), job.trials, job.seed, job.sigma)
+    results: dict[str, list[TrialResult]] = {}
+    for t in job.trusts:
+        blocked, cost = trust_belief(job.classes, job.inpainted, job.obstacle_prob, t, job.factor)
+        results[trust_label(t)] = [
+            simulate(blocked, job.gt, tr.start, tr.goal, job.config, cell_cost=cost)
+            for ts in sets for tr in ts.trials
+        ]
+    scores = lambda_score(results)  # type: ignore[arg-type]
 
     def mean_replans(rs: list[TrialResult]) -> float | None:
         ok = [r.replans for r in rs if r.reached]
         return float(np.mean(ok)) if ok else None
 
+    first = trust_label(job.trusts[0])
     return {
-        "trials": len(results[float(job.lambdas[0])]),
-        "scores": {str(lam): s for lam, s in scores.items()},
-        "reached": {str(lam): sum(r.reached for r in rs) for lam, rs in results.items()},
-        "replans": {str(lam): mean_replans(rs) for lam, rs in results.items()},
+        "trials": len(results[first]),
+        "scores": {str(k): v for k, v in scores.items()},
+        "reached": {k: sum(r.reached for r in rs) for k, rs in results.items()},
+        "replans": {k: mean_replans(rs) for k, rs in results.items()},
     }

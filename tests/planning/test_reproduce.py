@@ -19,7 +19,14 @@ from planning.demo import make_demo
 from planning.evaluate import summarize
 from planning.results.report import replace_section, update_section
 from planning.results.scenes import Frame, assign_buckets, difficulty, select_scenes, showcase
-from planning.results.stats import aggregate, check_targets, combine_modes, scene_means
+from planning.results.stats import (
+    Targets,
+    aggregate,
+    check_targets,
+    combine_modes,
+    scene_means,
+)
+from planning.probabilistic import DEFAULT_LAMBDAS
 from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
 from planning.results.study import COLUMNS, records_to_results
 from service.cli import main
@@ -112,7 +119,8 @@ def test_aggregate_cuts_gap_and_intervals() -> None:
 
     buckets = {"easy": {"fixed": a}, "hard": {"fixed": aggregate(scenes[1:2], COLS, "input",
                                                                  "GT", boot=50)}}
-    rows = check_targets({"fixed": a}, buckets, "ours", "input")
+    old = Targets(steps_cut=0.25, replans_cut=0.40, gap_closed=0.60, beat=None)
+    rows = check_targets({"fixed": a}, buckets, "ours", "input", old)
     met = {r["target"].split(" >=")[0]: r["met"] for r in rows}
     assert met["path steps cut"] is True  # 30% >= 25%
     assert met["replans cut"] is True  # 60% >= 40%
@@ -122,16 +130,40 @@ def test_aggregate_cuts_gap_and_intervals() -> None:
              "GT": _rec("r", [30], [0])}
     bad = aggregate([worse], COLS, "input", "GT", boot=50)
     assert bad["gap_closed"]["ours"]["mean"] == pytest.approx(-1.0)
-    rows = check_targets({"fixed": bad}, {"hard": {"fixed": bad}}, "ours", "input")
-    assert [r["met"] for r in rows] == [False, False, False, False]
+    rows = check_targets({"fixed": bad}, {"hard": {"fixed": bad}}, "ours", "input", old)
+    assert [r["met"] for r in rows] == [False, False, False, True, False]
     assert "hard steps" in rows[-1]["values"]["fixed"]
     # No gap to close (the baseline drive is as short as the GT's): undefined, not "met".
     flat = {c: _rec("r", [40], [0]) for c in COLS}
     agg = aggregate([flat], COLS, "input", "GT", boot=50)
     assert agg["gap_closed"]["ours"]["mean"] is None
     assert agg["vs_baseline"]["ours"]["replans_cut"]["mean"] is None  # 0 baseline replans
-    assert [r["met"] for r in check_targets({"fixed": agg}, {}, "ours", "input")][1:3] == [
+    assert [r["met"] for r in check_targets({"fixed": agg}, {}, "ours", "input", old)][1:3] == [
         None, None]
+
+
+def test_success_target_and_gap_ahead_of_a_column() -> None:
+    cols = ("input", "ours", "nearest", "GT")
+    # Ours loses one goal of ten that the baseline reaches: 10 points short.
+    scenes = [{
+        "input": _rec("r" * 10, [50] * 10, [4] * 10),
+        "ours": _rec("r" * 9 + "n", [30] * 9 + [3], [1] * 10),
+        "nearest": _rec("r" * 10, [40] * 10, [2] * 10),
+        "GT": _rec("r" * 10, [20] * 10, [0] * 10),
+    } for _ in range(3)]
+    a = aggregate(scenes, cols, "input", "GT", boot=200, seed=0, ours="ours")
+    assert a["vs_ours"]["input"]["success_diff"]["mean"] == pytest.approx(-0.1)
+    # gap: ours (50 - 30) / 30, nearest (50 - 40) / 30 -> difference 1/3 on every resample
+    assert a["vs_ours"]["nearest"]["gap_closed_diff"]["mean"] == pytest.approx(1 / 3)
+    assert a["vs_ours"]["nearest"]["gap_closed_diff"]["lo"] == pytest.approx(1 / 3)
+    rows = check_targets({"fixed": a}, {"easy": {"fixed": a}}, "ours", "input", Targets())
+    by = {r["target"].split(" (")[0].split(" >=")[0]: r for r in rows}
+    assert by["baseline-to-GT gap closed"]["met"] is False  # 67% < 75%
+    assert by["gap closed ahead of nearest"]["met"] is True
+    succ = next(r for r in rows if r["target"].startswith("success"))
+    assert succ["met"] is False and "overall -10.0 pt" in succ["values"]["fixed"]
+    world = check_targets({"fixed": a}, {}, "ours", "input", Targets.for_truth("world"))
+    assert [r["target"].split(" >=")[0] for r in world][:2] == ["path steps cut", "replans cut"]
 
 
 # ---------------------------------------------------------------- docs section
@@ -237,7 +269,7 @@ def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> 
     diffs = [s["difficulty"] for s in lid["scenes"]]
     assert diffs == sorted(diffs)
     assert all(s["gt_source"] == "target" for s in lid["scenes"])  # the method's protocol
-    assert doc["lambda"]["chosen"] in (0.5, 1.0, 2.0, 4.0, 8.0)
+    assert doc["lambda"]["chosen"] in {f"linear:{x:g}" for x in DEFAULT_LAMBDAS}
     assert doc["lambda"]["source"].startswith("search")
     assert doc["stereo"]["available"] is True and doc["stereo"]["pairs"] == 4
     assert len(doc["planning"]["stereo"]["scenes"]) == 3

@@ -42,9 +42,9 @@ def ros_data(body: dict) -> np.ndarray:
 
 
 def ros_cell_of(x: float, y: float) -> tuple[int, int]:
-    """Metres -> (row, col) in the response's ROS order, from the documented cell bounds:
-    row r covers y in (y_min + r res, y_min + (r + 1) res], col c covers [x_min + c res, ...)."""
-    row = int(np.ceil((y - G.y_min) / G.resolution)) - 1
+    """Metres -> (row, col) in the response's ROS order, as a ROS consumer computes it:
+    row = floor((y - y_min) / res), col = floor((x - x_min) / res)."""
+    row = int(np.floor((y - G.y_min) / G.resolution))
     return row, int(np.floor((x - G.x_min) / G.resolution))
 
 
