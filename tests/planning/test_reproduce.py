@@ -17,6 +17,7 @@ from perception.inpainting.model import InpaintNet
 from perception.io import Calib, write_calib, write_image
 from planning.demo import make_demo
 from planning.evaluate import summarize
+from planning.probabilistic import DEFAULT_LAMBDAS
 from planning.results.report import replace_section, update_section
 from planning.results.scenes import Frame, assign_buckets, difficulty, select_scenes, showcase
 from planning.results.stats import (
@@ -26,7 +27,6 @@ from planning.results.stats import (
     combine_modes,
     scene_means,
 )
-from planning.probabilistic import DEFAULT_LAMBDAS
 from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
 from planning.results.study import COLUMNS, records_to_results
 from service.cli import main
