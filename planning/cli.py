@@ -2,6 +2,14 @@
 
 Decisions worth knowing:
 
+* With ``--observed FILE`` (and with ``--demo``, whose input map is the observation) every map
+  is planned as a belief (``planning.belief``): cells the observation saw keep their state,
+  observed obstacles are lethal, and every cell a map adds is imagined and costs ``1 + lambda *
+  p`` (p its obstacle probability: the map file's ``obstacle_prob`` array when an .npz has one,
+  else 1 for an obstacle class and 0 for a free one); ``--imagined walls`` plans them as walls
+  (the method's rule).
+* ``--robot-radius R`` plans for a disk robot: every map and the GT are inflated by R cells
+  (configuration space), trials are sampled on cells free after inflation.
 * Belief maps' unknown cells follow ``--unknown`` (default free: the optimistic baseline). The
   ground truth's unknown cells are free: the GT has no observation there, and the robot can only
   be stopped by an obstacle somebody observed.
@@ -22,9 +30,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from perception.atomic import atomic_write_json, atomic_write_text
+from perception.labels import OBSTACLE_TRAIN
 from perception.render import render_bev, write_png
+from planning.belief import CellSource, TrustConfig, cell_sources, disk, trust_costs
 from planning.evaluate import markdown_table, run_study, safe_name, summarize, write_paths_png
 from planning.grid import (
     UnknownPolicy,
@@ -33,6 +44,7 @@ from planning.grid import (
     obstacle_grid,
     scale_to_factor,
 )
+from planning.probabilistic import pool_cost
 from planning.simulate import SimConfig
 from planning.trials import (
     StartMode,
@@ -145,6 +157,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="Unknown cells of the belief maps: free (optimistic baseline, default) or occupied. "
         "Unknown ground-truth cells are always free.",
     )
+    p.add_argument(
+        "--observed",
+        metavar="FILE",
+        help="The sensor's own map (same formats): its cells are observations, whatever a --map "
+        "adds is imagined and planned as a cost (see --imagined). Default with --demo: its input.",
+    )
+    p.add_argument(
+        "--imagined",
+        choices=["cost", "walls"],
+        default="cost",
+        help="With --observed/--demo: imagined cells cost 1 + lambda * p (default, never walls) "
+        "or are walls where their class is an obstacle (the method's rule).",
+    )
+    p.add_argument(
+        "--lambda", dest="lam", type=float, default=8.0, metavar="L",
+        help="Cost per unit of obstacle probability of an imagined cell (default 8).",
+    )
+    p.add_argument(
+        "--robot-radius", type=float, default=0.0, metavar="CELLS",
+        help="Disk robot radius in planning cells: maps and GT are inflated by it (default 0).",
+    )
+    p.add_argument(
+        "--corner-cutting", action=argparse.BooleanOptionalAction, default=True,
+        help="Allow diagonal moves past an obstacle's corner (default on, the method's).",
+    )
     p.add_argument("--no-progress", action="store_true", help="Do not show tqdm progress bars.")
     p.add_argument("--out", required=True, metavar="DIR", help="Output folder.")
     p.set_defaults(func=run_eval_planning)
@@ -165,15 +202,19 @@ def parse_map_arg(text: str) -> tuple[str, str]:
     return name, file
 
 
-def _load_inputs(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], np.ndarray, dict]:
-    """-> (belief class grids by name, GT class grid, a description for results.json)."""
+def _load_inputs(
+    args: argparse.Namespace,
+) -> tuple[dict[str, np.ndarray], np.ndarray, dict, np.ndarray | None, dict[str, np.ndarray]]:
+    """-> (belief class grids by name, GT class grid, a description for results.json, the
+    observed class grid or None, obstacle probabilities by map name where a file has them)."""
     if args.demo:
-        if args.gt or args.map:
-            raise ValueError("--demo replaces --gt and --map; give one or the other")
+        if args.gt or args.map or args.observed:
+            raise ValueError("--demo replaces --gt, --map and --observed; give one or the other")
         from planning.demo import make_demo
 
         scene = make_demo()
-        return scene.maps(), scene.gt, {"demo": True, "scene": scene}
+        maps = scene.maps()
+        return maps, scene.gt, {"demo": True, "scene": scene}, maps["input"], {}
     if not args.gt:
         raise ValueError("--gt FILE is required (or --demo)")
     if not args.map:
@@ -185,6 +226,7 @@ def _load_inputs(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], np.nd
         raise ValueError(f"--map names must be unique; repeated: {', '.join(dup)}")
     gt, _ = load_class_grid(args.gt)
     maps: dict[str, np.ndarray] = {}
+    probs: dict[str, np.ndarray] = {}
     for name, file in pairs:
         classes, _ = load_class_grid(file)
         if classes.shape != gt.shape:
@@ -193,7 +235,19 @@ def _load_inputs(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], np.nd
                 f"({args.gt}) is {gt.shape[0]}x{gt.shape[1]}; all maps must have the same shape"
             )
         maps[name] = classes
-    return maps, gt, {"demo": False, "gt": args.gt, "maps": dict(pairs)}
+        path = Path(file.split(".npz:")[0] + ".npz") if ".npz" in file else None
+        if path is not None and path.is_file():
+            with np.load(path, allow_pickle=False) as z:
+                if "obstacle_prob" in z.files and z["obstacle_prob"].shape == gt.shape:
+                    probs[name] = np.asarray(z["obstacle_prob"], np.float32)
+    observed = None
+    if args.observed:
+        observed, _ = load_class_grid(args.observed)
+        if observed.shape != gt.shape:
+            raise ValueError(f"--observed {args.observed} is {observed.shape} but the GT is "
+                             f"{gt.shape}; all maps must have the same shape")
+    source = {"demo": False, "gt": args.gt, "maps": dict(pairs), "observed": args.observed}
+    return maps, gt, source, observed, probs
 
 
 def _trial_sets(
@@ -228,17 +282,35 @@ def run_eval_planning(args: argparse.Namespace) -> int:
         sensor_range=args.sensor_range,
         sense_every=args.sense_every,
         step_budget=args.step_budget,
+        corner_cutting=args.corner_cutting,
     )
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out {out}: exists and is not a folder")
-    maps, gt_classes, source = _load_inputs(args)
+    maps, gt_classes, source, observed, probs = _load_inputs(args)
     unknown = UnknownPolicy(args.unknown)
-    beliefs = {
-        name: downsample_occupied(obstacle_grid(c, unknown), factor) for name, c in maps.items()
-    }
+    trust = TrustConfig(lam=args.lam)
+    if args.robot_radius < 0:
+        raise ValueError(f"--robot-radius must be >= 0, got {args.robot_radius}")
+    beliefs: dict[str, np.ndarray] = {}
+    costs: dict[str, np.ndarray] = {}
+    for name, c in maps.items():
+        if observed is None or args.imagined == "walls" or np.array_equal(c, observed):
+            beliefs[name] = downsample_occupied(obstacle_grid(c, unknown), factor)
+            continue
+        src = cell_sources(observed, c)
+        p = probs.get(name, OBSTACLE_TRAIN[c].astype(np.float32))
+        lethal, cost = trust_costs(src, p, trust)
+        if unknown is UnknownPolicy.OCCUPIED:
+            lethal |= src == CellSource.UNKNOWN
+        beliefs[name], costs[name] = pool_cost(lethal, cost, factor)
     gt = downsample_occupied(obstacle_grid(gt_classes, UnknownPolicy.FREE), factor)
     beliefs[GT_NAME] = gt
+    if args.robot_radius > 0:
+        # Configuration space of a disk robot: what its centre may not enter.
+        foot = disk(args.robot_radius)
+        beliefs = {k: ndimage.binary_dilation(v, structure=foot) for k, v in beliefs.items()}
+        gt = beliefs[GT_NAME]
     free = common_free(beliefs.values())
     modes = [StartMode.FIXED, StartMode.RANDOM] if args.start == "both" else [StartMode(args.start)]
     sets = _trial_sets(args, modes, free)
@@ -258,6 +330,9 @@ def run_eval_planning(args: argparse.Namespace) -> int:
         "scale_factor": factor,
         "unknown": unknown.value,
         "gt_unknown": "free",
+        "imagined": None if observed is None else args.imagined,
+        "trust": {"lambda": args.lam, "maps": sorted(costs)},
+        "robot_radius_cells": args.robot_radius,
         "config": {
             "sensor_range": config.sensor_range,
             "sense_every": config.sense_every,
@@ -272,7 +347,8 @@ def run_eval_planning(args: argparse.Namespace) -> int:
     paths: dict[str, dict[str, list[list[int]]]] = {}
     for mode, trials in sets.items():
         desc = f"{mode.value} start"
-        results = run_study(beliefs, gt, trials, config, progress=not args.no_progress, desc=desc)
+        results = run_study(beliefs, gt, trials, config, progress=not args.no_progress, desc=desc,
+                            costs=costs)
         summaries = {name: summarize(rs) for name, rs in results.items()}
         if mode is StartMode.FIXED:
             title = (
@@ -298,7 +374,11 @@ def run_eval_planning(args: argparse.Namespace) -> int:
     header = (
         f"Planning study: {gt.shape[0]}x{gt.shape[1]} planning grid (scale 1/{factor}), "
         f"sensor range {config.sensor_range:g} cells, sense every {config.sense_every} moves, "
-        f"belief unknown = {unknown.value}, GT unknown = free, seed {args.seed}."
+        f"belief unknown = {unknown.value}, GT unknown = free, seed {args.seed}"
+        + (f"; imagined cells of {', '.join(sorted(costs))} cost 1 + {args.lam:g} * p (only "
+           "observed obstacles are walls)" if costs else "")
+        + (f"; robot radius {args.robot_radius:g} cells" if args.robot_radius > 0 else "")
+        + "."
     )
     text = "\n".join([header, "", *tables])
     doc["seconds"] = round(time.perf_counter() - t0, 3)

@@ -113,12 +113,15 @@ def run_study(
     *,
     progress: bool = True,
     desc: str | None = None,
+    costs: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, list[TrialResult]]:
     """Simulate every trial on every belief grid (name -> (H, W) bool) over ``gt`` (H, W) bool.
 
-    Returns name -> results in trial order. Include the ground truth among ``beliefs`` to get
-    the GT column.
+    ``costs``: name -> (H, W) float cell costs >= 1 for the beliefs planned with costs (the
+    trust-aware ones). Returns name -> results in trial order. Include the ground truth among
+    ``beliefs`` to get the GT column.
     """
+    costs = costs or {}
     out: dict[str, list[TrialResult]] = {name: [] for name in beliefs}
     bar = tqdm(
         total=len(trials) * len(beliefs),
@@ -130,7 +133,9 @@ def run_study(
     with bar:
         for t in trials.trials:
             for name, belief in beliefs.items():
-                out[name].append(simulate(belief, gt, t.start, t.goal, config))
+                out[name].append(
+                    simulate(belief, gt, t.start, t.goal, config, cell_cost=costs.get(name))
+                )
                 bar.update()
     return out
 

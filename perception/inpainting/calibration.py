@@ -1,4 +1,5 @@
-"""Calibrated obstacle probabilities: Platt scaling of the network's obstacle probability.
+"""Calibrated obstacle probabilities: Platt scaling or isotonic regression of the network's
+obstacle probability.
 
 The network's obstacle probability ``p`` (the summed softmax of the obstacle classes, after
 fusion) is over- or under-confident in ways that depend on the data it was trained on. A
@@ -7,9 +8,11 @@ two-parameter logistic map fitted on validation pairs,
     p_cal = sigmoid(a * logit(p) + b),
 
 is monotone (it never reorders cells, so the argmax map is unchanged), keeps 0 and 1 fixed, and
-is what temperature scaling becomes for a binary event (``a = 1 / T``) plus a bias. It is stored
-in the weights' meta (``meta["calibration"]``) by ``imagine calibrate`` and applied by
-``Inpainter`` to the cells it imagines.
+is what temperature scaling becomes for a binary event (``a = 1 / T``) plus a bias; isotonic
+regression (``fit_isotonic``, the default of ``imagine calibrate``) fits any monotone shape.
+``imagine calibrate`` stores it beside the weights, in ``WEIGHTS.calibration.json`` (``sidecar``),
+with the weights' version, so the 15 MB weights file is not rewritten; ``Inpainter.load`` applies
+it to the cells it imagines (a ``meta["calibration"]`` inside the weights works too).
 
 Reliability: ``reliability`` bins (p, outcome) pairs into equal-width bins and reports the
 expected calibration error (ECE, the count-weighted mean |frequency - mean p| over bins);
@@ -28,7 +31,10 @@ from scipy import optimize
 
 __all__ = [
     "Calibration",
+    "sidecar_path",
+    "load_sidecar",
     "fit_platt",
+    "fit_isotonic",
     "reliability",
     "reliability_png",
     "EPS",
@@ -44,37 +50,110 @@ def _logit(p: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Calibration:
-    """``p_cal = sigmoid(a * logit(p) + b)``; identity at a = 1, b = 0."""
+    """A monotone map of the obstacle probability.
+
+    ``method="platt"``: ``p_cal = sigmoid(a * logit(p) + b)`` (identity at a = 1, b = 0).
+    ``method="isotonic"``: piecewise-linear through the knots ``(xs, ys)`` (non-decreasing),
+    flat beyond the first and last knot.
+    """
 
     a: float = 1.0
     b: float = 0.0
+    method: str = "platt"
+    xs: tuple[float, ...] = ()
+    ys: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.a) and self.a > 0 and math.isfinite(self.b)):
-            raise ValueError(f"calibration needs a finite a > 0 and a finite b, got {self}")
+        if self.method == "platt":
+            if not (math.isfinite(self.a) and self.a > 0 and math.isfinite(self.b)):
+                raise ValueError(f"calibration needs a finite a > 0 and a finite b, got {self}")
+        elif self.method == "isotonic":
+            xs, ys = np.asarray(self.xs, float), np.asarray(self.ys, float)
+            if (xs.size < 2 or xs.shape != ys.shape or np.any(np.diff(xs) < 0)
+                    or np.any(np.diff(ys) < -1e-12) or ys.min() < 0 or ys.max() > 1):
+                raise ValueError("isotonic calibration needs >= 2 sorted knots with values in "
+                                 "[0, 1] that never decrease")
+        else:
+            raise ValueError(f"unknown calibration method {self.method!r} (platt, isotonic)")
 
     def apply(self, p: np.ndarray) -> np.ndarray:
-        """Probabilities (any shape; NaN stays NaN) -> calibrated, same shape, float32.
-        Exact 0 and 1 (observed cells) are kept."""
+        """Probabilities (any shape; NaN stays NaN) -> calibrated, same shape, float32."""
         p = np.asarray(p, np.float32)
-        z = self.a * _logit(p) + self.b
-        out = (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
-        out = np.where(p <= 0.0, 0.0, np.where(p >= 1.0, 1.0, out)).astype(np.float32)
+        if self.method == "isotonic":
+            out = np.interp(np.nan_to_num(p, nan=0.0), self.xs, self.ys).astype(np.float32)
+        else:
+            z = self.a * _logit(p) + self.b
+            out = (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
         out[np.isnan(p)] = np.nan
         return out
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, Any]:
+        if self.method == "isotonic":
+            return {"method": "isotonic", "xs": [round(float(x), 6) for x in self.xs],
+                    "ys": [round(float(y), 6) for y in self.ys]}
         return {"method": "platt", "a": float(self.a), "b": float(self.b)}
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any]) -> Calibration | None:
-        """The calibration stored in a weights' meta, or None."""
+        """The calibration stored in a weights' meta (or a sidecar's ``calibration``), or None."""
         c = meta.get("calibration")
         if not isinstance(c, dict):
             return None
-        if c.get("method") != "platt":
-            raise ValueError(f"unknown calibration method {c.get('method')!r} in the weights")
-        return cls(float(c["a"]), float(c["b"]))
+        if c.get("method") == "platt":
+            return cls(float(c["a"]), float(c["b"]))
+        if c.get("method") == "isotonic":
+            return cls(method="isotonic", xs=tuple(float(x) for x in c["xs"]),
+                       ys=tuple(float(y) for y in c["ys"]))
+        raise ValueError(f"unknown calibration method {c.get('method')!r}")
+
+
+def fit_isotonic(p: np.ndarray, y: np.ndarray, bins: int = 200) -> Calibration:
+    """Isotonic regression of outcomes ``y`` (N,) bool on probabilities ``p`` (N,), on
+    ``bins`` quantile bins (``scipy.optimize.isotonic_regression``, count-weighted), as knots
+    at each bin's mean p."""
+    p = np.asarray(p, np.float64).reshape(-1)
+    y = np.asarray(y, bool).reshape(-1)
+    if p.shape != y.shape or p.size == 0:
+        raise ValueError(f"need equal, non-empty p and y, got {p.shape} and {y.shape}")
+    order = np.argsort(p, kind="stable")
+    groups = np.array_split(order, min(bins, p.size))
+    xs = np.array([p[g].mean() for g in groups])
+    fr = np.array([y[g].mean() for g in groups])
+    w = np.array([len(g) for g in groups], float)
+    ys = optimize.isotonic_regression(fr, weights=w, increasing=True).x
+    # Knots at 0 and 1 so every input maps inside the fitted range.
+    xs = np.concatenate([[0.0], xs, [1.0]])
+    ys = np.concatenate([[ys[0]], ys, [ys[-1]]])
+    return Calibration(method="isotonic", xs=tuple(xs.tolist()),
+                       ys=tuple(np.clip(ys, 0.0, 1.0).tolist()))
+
+
+def sidecar_path(weights: str | Path) -> Path:
+    """``weights/inpaint.pt`` -> ``weights/inpaint.calibration.json``."""
+    w = Path(weights)
+    return w.with_name(w.stem + ".calibration.json")
+
+
+def load_sidecar(weights: str | Path, version: str) -> Calibration | None:
+    """The calibration stored beside ``weights``, or None when there is none. ValueError
+    naming the file when it is unreadable or was fitted for other weights (``version``)."""
+    import json
+
+    path = sidecar_path(weights)
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        cal = Calibration.from_meta({"calibration": doc["calibration"]})
+        fitted_for = str(doc["weights_version"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not a readable calibration file ({exc})") from exc
+    if fitted_for != version:
+        raise ValueError(
+            f"{path}: fitted for weights version {fitted_for}, but {Path(weights).name} is "
+            f"version {version}; rerun 'imagine calibrate' or remove the file"
+        )
+    return cal
 
 
 def fit_platt(p: np.ndarray, y: np.ndarray, max_samples: int = 2_000_000, seed: int = 0

@@ -316,10 +316,12 @@ def _run_tune_fusion(args: argparse.Namespace) -> int:
 def _register_calibrate(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "calibrate",
-        help="calibrate the obstacle probability (Platt scaling) on validation pairs",
-        description="Fit p_cal = sigmoid(a * logit(p) + b) to the imagined cells' obstacle "
-        "probability on validation pairs, write a copy of the weights that carries it "
-        "(Inpainter applies it), and report reliability (ECE, diagram) before and after on "
+        help="calibrate the obstacle probability (isotonic or Platt) on validation pairs",
+        description="Fit a monotone map (isotonic regression, or Platt scaling p_cal = "
+        "sigmoid(a * logit(p) + b)) of the imagined cells' obstacle "
+        "probability on validation pairs, write it beside the weights (WEIGHTS.calibration."
+        "json, with the weights' version; Inpainter.load applies it), and report reliability "
+        "(ECE, diagram) before and after on "
         "the --eval folders (e.g. the test sequence of the lidar pairs and of stereo pairs).",
     )
     p.add_argument("--weights", required=True, help="inpainting weights (export)")
@@ -327,7 +329,9 @@ def _register_calibrate(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--sequences", nargs="+", required=True, help="validation sequences (never the test one)"
     )
-    p.add_argument("--out", required=True, help="weights file to write (with the calibration)")
+    p.add_argument("--out", default=None,
+                   help="calibration file to write (default WEIGHTS.calibration.json, which "
+                   "Inpainter.load picks up)")
     p.add_argument(
         "--eval", nargs="+", default=[], metavar="NAME=DIR:SEQ",
         help="reliability reports, e.g. lidar=data/pairs2:10 stereo=runs/repro/stereo_pairs:10",
@@ -338,6 +342,8 @@ def _register_calibrate(subparsers: argparse._SubParsersAction) -> None:
         "--target", choices=("world", "voxel"), default="voxel",
         help="truth the outcomes come from (default voxel, the method's metric)",
     )
+    p.add_argument("--method", choices=("isotonic", "platt"), default="isotonic",
+                   help="isotonic regression (default) or Platt scaling")
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads")
     p.add_argument("--seed", type=int, default=0, help="seed of the cell subsample")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -356,13 +362,15 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     from perception.atomic import atomic_write_json
     from perception.inpainting.calibration import (
         collect_outcomes,
+        fit_isotonic,
         fit_platt,
         reliability,
         reliability_png,
+        sidecar_path,
     )
-    from perception.inpainting.checkpoint import load_export, save_export
+    from perception.inpainting.checkpoint import load_export
     from perception.inpainting.data import find_pairs
-    from perception.inpainting.infer import Inpainter
+    from perception.inpainting.infer import Inpainter, _file_version
 
     seqs = _sequences(args.sequences)
     evals = [_parse_eval(t) for t in args.eval]
@@ -371,22 +379,29 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     files = find_pairs(args.data, seqs)
     if not files:
         raise ValueError(f"{args.data}: no pairs in sequences {' '.join(seqs)}")
-    if Path(args.out).resolve() == Path(args.weights).resolve():
-        raise ValueError("--out must differ from --weights (the input is left untouched)")
-    inp = Inpainter.load(args.weights, threads=args.threads)
+    out = Path(args.out) if args.out else sidecar_path(args.weights)
+    if out.resolve() == Path(args.weights).resolve():
+        raise ValueError("--out must differ from --weights (the weights are left untouched)")
+    side = sidecar_path(args.weights)
+    if side.is_file() and side.resolve() != out.resolve():
+        raise ValueError(f"{side} exists and would override the new calibration; remove it")
+    model_, config_, meta_ = load_export(args.weights)
+    inp = Inpainter(model_, config_, meta_, version=_file_version(Path(args.weights)))
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(int(args.threads))
     inp.calibration = None  # fit on the raw probability
     progress = not args.no_progress
     p, y = collect_outcomes(files, inp, args.target, progress, seed=args.seed)
-    cal = fit_platt(p, y, seed=args.seed)
+    cal = fit_platt(p, y, seed=args.seed) if args.method == "platt" else fit_isotonic(p, y)
     fit_rel = (reliability(p, y), reliability(cal.apply(p), y))
-    print(f"calibration on {len(files)} pairs ({p.size} cells): a = {cal.a:.4f}, b = {cal.b:.4f}; "
-          f"ECE {100 * fit_rel[0]['ece']:.2f} % -> {100 * fit_rel[1]['ece']:.2f} %")
-    model, config, meta = load_export(args.weights)
-    meta = {k: v for k, v in meta.items() if k != "calibration"}
-    meta["calibration"] = {**cal.to_dict(), "fitted_on": list(seqs), "target": args.target,
-                           "pairs": len(files), "cells": int(p.size)}
-    save_export(args.out, model, config, meta)
-    report: dict = {"calibration": meta["calibration"], "weights": str(args.weights),
+    print(f"{args.method} calibration on {len(files)} pairs ({p.size} cells); ECE {100 * fit_rel[0]['ece']:.2f} % -> {100 * fit_rel[1]['ece']:.2f} %")
+    doc = {"format": "imagine-calibration/1", "weights_version": inp.version,
+           "calibration": cal.to_dict(), "fitted_on": list(seqs), "target": args.target,
+           "pairs": len(files), "cells": int(p.size),
+           "ece_fit": {"raw": fit_rel[0]["ece"], "calibrated": fit_rel[1]["ece"]}}
+    report: dict = {"calibration": doc, "weights": str(args.weights),
                     "fit": {"raw": fit_rel[0], "calibrated": fit_rel[1]}, "eval": {}}
     for name, folder, eseqs in evals:
         efiles = find_pairs(folder, eseqs)
@@ -404,7 +419,8 @@ def _run_calibrate(args: argparse.Namespace) -> int:
                             f"obstacle probability, {name} input, sequence {','.join(eseqs)}")
     if args.report:
         atomic_write_json(Path(args.report) / "reliability.json", report)
-    print(f"wrote {args.out}")
+    atomic_write_json(out, doc)
+    print(f"wrote {out}")
     return 0
 
 

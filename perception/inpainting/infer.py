@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from perception.inpainting.calibration import Calibration
+from perception.inpainting.calibration import Calibration, load_sidecar
 from perception.inpainting.checkpoint import load_export
 from perception.inpainting.config import InpaintConfig
 from perception.inpainting.fusion import NearestFusion, fuse_nearest, fused_decision
@@ -114,9 +114,12 @@ class Inpainter:
             torch.set_num_threads(int(threads))
         model, config, meta = load_export(path, map_location="cpu")
         assert isinstance(model, InpaintNet)
-        return cls(
-            model, config, meta, device=device, version=_file_version(path), precision=precision
-        )
+        version = _file_version(path)
+        inp = cls(model, config, meta, device=device, version=version, precision=precision)
+        side = load_sidecar(path, version)
+        if side is not None:
+            inp.calibration = side
+        return inp
 
     @classmethod
     def default(

@@ -215,3 +215,37 @@ def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, monkeypatch, e
 def test_cli_demo_and_files_conflict(tmp_path, capsys) -> None:
     rc = main(["eval-planning", "--demo", "--gt", "x.png", "--out", str(tmp_path)])
     assert rc == 2 and "--demo" in capsys.readouterr().err
+
+
+def test_cli_plans_imagined_cells_as_costs_against_an_observation(tmp_path, capsys) -> None:
+    # Truth: open road with a hedge across it that has a gate. The observation saw the left
+    # part only; a "fill" grew the hedge through the gate. As walls that fill cuts every goal
+    # on the right off; as a belief (the default with --observed) it cannot.
+    h, w = 30, 40
+    road, veg = 9, 15
+    gt = np.full((h, w), road, np.uint8)
+    gt[:, 25] = veg
+    gt[12:16, 25] = road
+    observed = gt.copy()
+    observed[:, 18:] = 0
+    fill = gt.copy()
+    fill[:, 25] = veg
+    for name, arr in (("gt", gt), ("obs", observed), ("fill", fill)):
+        np.save(tmp_path / f"{name}.npy", arr)
+    base = ["eval-planning", "--gt", str(tmp_path / "gt.npy"), "--map",
+            f"fill={tmp_path / 'fill.npy'}", "--observed", str(tmp_path / "obs.npy"),
+            "--trials", "8", "--start", "random", "--sensor-range", "6", "--no-progress"]
+    assert main([*base, "--out", str(tmp_path / "cost")]) == 0
+    assert main([*base, "--imagined", "walls", "--out", str(tmp_path / "walls")]) == 0
+    capsys.readouterr()
+    cost = json.loads((tmp_path / "cost" / "results.json").read_text())
+    walls = json.loads((tmp_path / "walls" / "results.json").read_text())
+    assert cost["trust"]["maps"] == ["fill"] and walls["trust"]["maps"] == []
+    sc, sw = (d["modes"]["random"]["summary"] for d in (cost, walls))
+    assert sc["fill"]["reached"] == sc["GT"]["reached"]
+    assert sw["fill"]["reached"] < sw["GT"]["reached"]
+    # A disk robot: maps and GT inflated, still consistent.
+    assert main([*base, "--robot-radius", "1", "--no-corner-cutting",
+                 "--out", str(tmp_path / "fat")]) == 0
+    fat = json.loads((tmp_path / "fat" / "results.json").read_text())
+    assert fat["robot_radius_cells"] == 1 and fat["config"]["corner_cutting"] is False
