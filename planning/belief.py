@@ -7,8 +7,9 @@ module keeps them apart and turns them into what a planner needs:
   free / imagined obstacle (a mask cell the network filled; its argmax decides which), or
   unknown (outside the hull: nothing seen, nothing imagined).
 * ``TrustConfig`` + ``trust_costs``: **only observed obstacles are lethal**. Imagined cells get
-  a finite cost that rises with their obstacle probability (``1 + lam * p``, or the log-odds
-  form ``1 + lam * -log(1 - p)``); observed free and unknown cells cost 1. Optionally imagined
+  a finite cost that rises with their obstacle probability (``1 + lam * p``, the log-odds
+  form ``1 + lam * -log(1 - p)``, or the hinge ``1 + lam * max(0, 2p - 1)``, which leaves
+  likely-free cells at 1 as the argmax map does); observed free and unknown cells cost 1. Optionally imagined
   cells whose (calibrated) probability is at least ``lethal_p`` are lethal too, a choice the
   user makes knowingly: without it the planner on ``(lethal, cost)`` finds a path whenever the
   optimistic map (unknown = free, observed obstacles only) has one, because both block exactly
@@ -65,6 +66,7 @@ SOURCE_NAMES: dict[int, str] = {s.value: s.name.lower() for s in CellSource}
 class CostKind(StrEnum):
     LINEAR = "linear"  # 1 + lam * p
     LOGODDS = "logodds"  # 1 + lam * -log(1 - p), p clipped below 1 - 1e-3
+    HINGE = "hinge"  # 1 + lam * max(0, 2p - 1): free below p = 0.5, like the argmax map
 
 
 def _check_classes(name: str, a: np.ndarray) -> np.ndarray:
@@ -110,7 +112,7 @@ class TrustConfig:
     """The trust-aware cost model (module docstring).
 
     lam: extra cost per unit of obstacle probability (linear) or of -log(1 - p) (log-odds).
-    kind: ``linear`` or ``logodds``.
+    kind: ``linear``, ``logodds`` or ``hinge``.
     lethal_p: None (default): imagined cells are never lethal. A number in (0, 1]: imagined
         cells whose obstacle probability is at least this are lethal too (use it only with
         calibrated probabilities; it gives up the reachability guarantee).
@@ -132,6 +134,8 @@ class TrustConfig:
         p = np.clip(np.asarray(p, np.float64), 0.0, 1.0)
         if self.kind is CostKind.LINEAR:
             return 1.0 + self.lam * p
+        if self.kind is CostKind.HINGE:
+            return 1.0 + self.lam * np.maximum(0.0, 2.0 * p - 1.0)
         return 1.0 - self.lam * np.log1p(-np.minimum(p, 1.0 - 1e-3))
 
 

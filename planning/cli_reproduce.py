@@ -34,10 +34,10 @@ def _lambdas(text: str) -> tuple[float, ...]:
 
 def _kinds(text: str) -> tuple[str, ...]:
     kinds = tuple(k.strip() for k in text.split(",") if k.strip())
-    bad = [k for k in kinds if k not in ("linear", "logodds")]
+    bad = [k for k in kinds if k not in ("linear", "logodds", "hinge")]
     if bad or not kinds:
         raise argparse.ArgumentTypeError(
-            f"expected linear, logodds or both (comma-separated), got {text!r}")
+            f"expected linear, logodds, hinge (comma-separated), got {text!r}")
     return kinds
 
 
@@ -107,7 +107,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cost", dest="cost_kinds", type=_kinds, default=("linear",),
                    metavar="K1,K2",
                    help="Cost forms searched with the lambdas: linear (1 + lambda * p), "
-                   "logodds (1 + lambda * -log(1 - p)), or both (default linear).")
+                   "logodds (1 + lambda * -log(1 - p)), hinge (1 + lambda * max(0, 2p - 1)); "
+                   "several comma-separated (default linear).")
     p.add_argument("--lethal-p", type=float, default=None, metavar="P",
                    help="Also treat imagined cells with (calibrated) obstacle probability >= P "
                    "as walls (default: never; only observed obstacles are lethal).")

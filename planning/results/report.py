@@ -326,8 +326,8 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
         "Ours (`inpainted`): observed obstacles are lethal"
         + (f", and imagined cells with obstacle probability p >= {lethal:g}" if lethal else
            "; imagined cells never are")
-        + ". An imagined cell costs 1 + lambda * p (linear) or 1 + lambda * -log(1 - p) "
-        "(log-odds) per unit of move length; observed free cells and cells outside the hull cost "
+        + ". An imagined cell costs 1 + lambda * p (linear), 1 + lambda * -log(1 - p) "
+        "(log-odds) or 1 + lambda * max(0, 2p - 1) (hinge) per unit of move length; observed free cells and cells outside the hull cost "
         "1. So whenever the baseline's map has a path, ours has one. Sensing resets seen free "
         "cells to cost 1 and makes seen obstacles lethal; replanning triggers as for the other "
         "columns (a lethal cell on the path). "

@@ -241,7 +241,7 @@ def check_targets(
             d = a.get("vs_ours", {}).get(beat, {}).get("gap_closed_diff")
             return None if d is None else d["lo"]
 
-        row(f"gap closed ahead of {beat} (95% CI of the difference above 0)", lo_diff,
+        row(f"gap closed ahead of {beat} (lower 95% bound of ours - {beat} > 0)", lo_diff,
             lambda v: v > 0)
     slack = targets.success_slack
     short: dict[str, list[str]] = {}
