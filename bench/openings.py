@@ -35,14 +35,15 @@ def main() -> None:
     ap.add_argument("--sequences", nargs="+", default=["10"])
     ap.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
     ap.add_argument("--radius", type=float, default=10.0, help="closing radius, cells")
-    ap.add_argument("--lethal-p", type=float, default=0.9)
+    ap.add_argument("--lethal-p", type=float, nargs="+", default=[0.9, 0.7, 0.5])
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-progress", dest="progress", action="store_false")
     args = ap.parse_args()
     files = find_pairs(args.data, [f"{int(s):02d}" for s in args.sequences])
     inp = Inpainter.load(args.weights, threads=args.threads)
-    names = ("argmax", "nearest", "trust", f"trust, lethal p >= {args.lethal_p:g}")
+    names = ("argmax", "nearest", "trust", *(f"trust, lethal p >= {p:g}" for p in args.lethal_p))
     totals = {n: [0, 0, 0, 0] for n in names}
-    for f in tqdm(files, unit="pair"):
+    for f in tqdm(files, unit="pair", disable=not args.progress):
         classes, mask, world = load_pair(f, "world")
         labels, _ = find_openings(obstacle_grid(world), args.radius)
         res = inp(classes, mask)
@@ -51,8 +52,9 @@ def main() -> None:
             names[0]: obstacle_grid(res.classes),
             names[1]: obstacle_grid(nearest_fill(classes, mask)),
             names[2]: trust_costs(src, res.obstacle_prob, TrustConfig())[0],
-            names[3]: trust_costs(src, res.obstacle_prob, TrustConfig(lethal_p=args.lethal_p))[0],
         }
+        for name, p in zip(names[3:], args.lethal_p, strict=True):
+            walls[name] = trust_costs(src, res.obstacle_prob, TrustConfig(lethal_p=p))[0]
         region = mask & (classes == 0)
         for n, w in walls.items():
             s = score_openings(labels, w, region)

@@ -41,6 +41,7 @@ __all__ = [
     "SOURCE_NAMES",
     "CostKind",
     "TrustConfig",
+    "DEFAULT_TRUST",
     "Footprint",
     "cell_sources",
     "observed_obstacles",
@@ -137,6 +138,13 @@ class TrustConfig:
         if self.kind is CostKind.HINGE:
             return 1.0 + self.lam * np.maximum(0.0, 2.0 * p - 1.0)
         return 1.0 - self.lam * np.log1p(-np.minimum(p, 1.0 - 1e-3))
+
+
+DEFAULT_TRUST = TrustConfig(lam=2.0, kind=CostKind.LOGODDS)
+"""The default cost model of imagined cells (service, benches): ``1 + 2 * -log(1 - p)``. Chosen
+on the training scenes of ``imagine reproduce``'s cost-model search under both truths (voxel and
+complete world) as the best sum of relative path steps (docs/RESULTS.md, *Trust-aware
+planning*): a stronger trust (lambda 8-64) pays on the voxel truth and loses on the world truth."""
 
 
 def trust_costs(

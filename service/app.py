@@ -286,9 +286,9 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
         imagined_cost: Annotated[
             float | None,
             Form(ge=0.0, le=1000.0, description=(
-                "unknown=inpaint: lambda of the cost 1 + lambda * p of an imagined cell (p its "
-                f"obstacle probability; default {DEFAULT_TRUST.lam:g}). Imagined cells are never "
-                "walls unless lethal_confidence is given."
+                "unknown=inpaint: lambda of the cost 1 + lambda * -log(1 - p) of an imagined "
+                f"cell (p its obstacle probability; default {DEFAULT_TRUST.lam:g}). Imagined "
+                "cells are never walls unless lethal_confidence is given."
             )),
         ] = None,
         lethal_confidence: Annotated[

@@ -9,7 +9,8 @@ The unknown policies, as the planner sees cells without an observation:
 
 * ``inpaint`` (default): the inpainter fills the cells inside the hull. The result is a belief,
   not an observation (``planning.belief``): only observed obstacles are lethal; an imagined
-  cell costs ``1 + lam * p`` (its obstacle probability), so the planner finds a path whenever
+  cell costs more the likelier it is an obstacle (``DEFAULT_TRUST``), so the planner finds a
+  path whenever
   ``unknown=free`` does. Optionally (``lethal_confidence``) imagined cells at least that likely
   to be obstacles are lethal too, which gives that guarantee up. Cells outside the hull are
   free, as the method's planner drove through grey space too.
@@ -47,6 +48,7 @@ from perception.pipeline import (
 from perception.segmentation.segmenter import SegmenterLike
 from planning.astar import astar
 from planning.belief import (
+    DEFAULT_TRUST,
     CellSource,
     Footprint,
     TrustConfig,
@@ -57,6 +59,7 @@ from planning.belief import (
 from service.errors import ServiceError
 
 __all__ = [
+    "DEFAULT_TRUST",
     "UnknownMode",
     "StereoInput",
     "LidarInput",
@@ -114,11 +117,6 @@ class BevInput:
 
 
 SensorInput = StereoInput | LidarInput | BevInput
-
-
-DEFAULT_TRUST = TrustConfig(lam=8.0)
-"""The service's default cost model for imagined cells (chosen by ``imagine reproduce``'s
-search on training scenes, docs/RESULTS.md)."""
 
 
 @dataclass(frozen=True)

@@ -151,7 +151,8 @@ class PlannerInfo(BaseModel):
         description="'cost': imagined cells were priced, not walls (unknown=inpaint)."
     )
     imagined_cost: str | None = Field(
-        description="The cost of an imagined cell, e.g. '1 + 8 * p' (p: obstacle probability)."
+        description="The cost of an imagined cell, e.g. '1 + 2 * -log(1 - p)' (p: obstacle "
+        "probability)."
     )
     lethal_confidence: float | None = Field(
         description="Imagined cells at least this likely to be obstacles were lethal (null: none)."

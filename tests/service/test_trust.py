@@ -13,7 +13,7 @@ from perception.grid import DEFAULT_GRID as G
 from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
 from planning.belief import CellSource, Footprint, TrustConfig
 from service.errors import ServiceError
-from service.plan import BevInput, Models, PlanQuery, Timer, UnknownMode, plan
+from service.plan import DEFAULT_TRUST, BevInput, Models, PlanQuery, Timer, UnknownMode, plan
 from service.render import obstacle_image, render_panel
 from service.schemas import build_response
 
@@ -77,7 +77,8 @@ def test_a_wrong_imagined_wall_does_not_cut_the_goal_off() -> None:
     assert set(np.unique(occ[src == CellSource.IMAGINED_OBSTACLE]).tolist()) == {89}
     assert (occ[src == CellSource.OBSERVED_FREE] == 0).all()
     cost = np.frombuffer(base64.b64decode(body.cost.data), np.float32).reshape(G.shape)
-    assert cost[src == CellSource.IMAGINED_OBSTACLE] == pytest.approx(1 + 8 * 0.9)
+    assert cost[src == CellSource.IMAGINED_OBSTACLE] == pytest.approx(
+        float(DEFAULT_TRUST.cost_of(np.array(0.9))), rel=1e-6)
     # The free policy (the baseline) also reaches it; a goal the baseline reaches is kept.
     assert run(PlanQuery(goal=(40.0, 0.0), unknown=UnknownMode.FREE)).path is not None
 
