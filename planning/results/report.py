@@ -123,6 +123,15 @@ def _summary(d: Mapping) -> MapSummary:
                       stat(d["path_steps_moves"]), stat(d["replans"]), stat(d["replans_no_path"]))
 
 
+def _candidate_order(item: tuple[str, float]) -> tuple[str, float]:
+    """``("linear:16", x)`` -> ("linear", 16.0): kinds together, lambdas ascending."""
+    kind, _, lam = item[0].partition(":")
+    try:
+        return kind, float(lam)
+    except ValueError:
+        return kind, float("inf")
+
+
 def _met(flag: bool | None) -> str:
     return "n/a" if flag is None else ("**met**" if flag else "**missed**")
 
@@ -341,9 +350,10 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
             f"{s['train_trials']} trials per start mode: mean over scenes of the path steps over "
             "trials reached under every candidate.",
             "",
-            "| cost model | " + " | ".join(lam["means"]) + " |",
-            "|---|" + "---:|" * len(lam["means"]),
-            "| path steps | " + " | ".join(f"{v:.2f}" for v in lam["means"].values()) + " |",
+            "| cost model | path steps |",
+            "|---|---:|",
+            *(f"| {k}{' (chosen)' if k == lam['chosen'] else ''} | {v:.2f} |"
+              for k, v in sorted(lam["means"].items(), key=_candidate_order)),
             "",
         ]
 
