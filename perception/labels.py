@@ -26,6 +26,8 @@ __all__ = [
     "UNKNOWN_RGB",
     "INPAINT_RGB",
     "raw_to_train",
+    "looks_like_train_ids",
+    "KNOWN_RAW",
     "train_to_rgb",
     "rgb_to_train",
     "is_obstacle",
@@ -130,6 +132,25 @@ def raw_to_train(raw: np.ndarray, drop_moving: bool = True) -> np.ndarray:
     semantic = (raw.astype(np.int64) & 0xFFFF) if raw.dtype.kind in "iu" else raw.astype(np.int64)
     lut = _RAW_TO_TRAIN_STATIC if drop_moving else _RAW_TO_TRAIN_ALL
     return lut[semantic]
+
+
+KNOWN_RAW = np.zeros(_LUT_SIZE, dtype=bool)
+for _c in CLASSES:
+    KNOWN_RAW[_c.raw] = True
+
+
+def looks_like_train_ids(ids: np.ndarray) -> bool:
+    """Do these labels hold train (learning) ids 0..19 rather than raw SemanticKITTI ids?
+
+    True when every semantic id (lower 16 bits) is at most 19 and most of the non-zero ones
+    are not raw ids at all (raw ids under 20 are only 0, 1, 10, 11, 13, 15, 16 and 18), so
+    reading them as raw would drop most points.
+    """
+    sem = np.asarray(ids).astype(np.int64) & 0xFFFF
+    nz = sem[sem > 0]
+    if nz.size == 0 or int(nz.max()) > 19:
+        return False
+    return float(np.mean(~KNOWN_RAW[nz])) > 0.5
 
 
 def train_to_rgb(train: np.ndarray) -> np.ndarray:

@@ -8,9 +8,11 @@ loaded. Plans run in a bounded thread pool (``service.worker``); a full pool is 
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import platform
 import threading
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from importlib import metadata
@@ -26,7 +28,7 @@ from planning.belief import Footprint, TrustConfig
 from service.decode import LabelsFormat, parse_xy
 from service.errors import ServiceError, error_response, install_error_handlers
 from service.models import load_models, warm_up
-from service.plan import DEFAULT_TRUST, Models, PlanQuery, UnknownMode
+from service.plan import DEFAULT_TRUST, DeadlineExceeded, Models, PlanQuery, UnknownMode
 from service.request import (
     FILE_FIELDS,
     VALUE_FIELDS,
@@ -158,6 +160,37 @@ class UploadLimit:
         await self.app(scope, limited_receive, guarded_send)
 
 
+class InflightLimit:
+    """ASGI middleware: at most ``limit`` POST /plan requests are accepted at once, counted
+    from before their body is read until their response is sent; one more is a 503 with
+    Retry-After before any byte of its body is parsed, so uploads spooled to temporary files
+    stay under ``limit`` x the request size limit."""
+
+    def __init__(self, app: ASGIApp, limit: int, retry_after_s: int) -> None:
+        self.app = app
+        self.limit = limit
+        self.retry_after_s = retry_after_s
+        self.active = 0
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("path") != "/plan" or scope.get(
+            "method"
+        ) != "POST":
+            await self.app(scope, receive, send)
+            return
+        if self.active >= self.limit:
+            reason = f"busy: {self.active} plan requests are being received or run"
+            await error_response(
+                503, None, reason, {"Retry-After": str(self.retry_after_s)}
+            )(scope, receive, send)
+            return
+        self.active += 1  # one event loop: no lock needed
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.active -= 1
+
+
 def _require_multipart(request: Request) -> None:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype != "multipart/form-data":
@@ -185,6 +218,7 @@ _ERRORS = {
         415: "Not multipart/form-data, or a file of an unsupported type.",
         422: "Bad input: the body's 'field' names it.",
         503: "Busy (Retry-After), or a model the request needs is not loaded.",
+        504: "The request's deadline (imagine serve --request-timeout) passed.",
     }.items()
 }
 
@@ -217,6 +251,10 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
     install_error_handlers(app)
     # Six files at most, each within the limit, plus room for the form's small fields.
     app.add_middleware(UploadLimit, limit=len(FILE_FIELDS) * settings.max_upload_bytes + MB)
+    # Outermost: refuse before the body is read (added last, so it wraps UploadLimit).
+    app.add_middleware(
+        InflightLimit, limit=settings.inflight_limit, retry_after_s=settings.retry_after_s
+    )
 
     @app.get("/healthz", response_model=HealthResponse, tags=["ops"])
     async def healthz() -> HealthResponse:
@@ -324,6 +362,7 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
         bev: Annotated[UploadFile | None, File(description=_FILE_DOC["bev"])] = None,
     ) -> Response:
         """Build the BEV, fill the unknown, plan. See the schema for the grid's row order."""
+        deadline = time.monotonic() + settings.request_timeout_s
         form = await request.form()  # already parsed by FastAPI; cached on the request
         seen: set[str] = set()
         for key, value in form.multi_items():
@@ -373,16 +412,32 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
             fmt=format,
             include=parse_include(include),
             labels_format=labels_format,
+            max_stereo_pixels=settings.max_stereo_pixels,
+            deadline=deadline,
         )
         if not runtime.ready.is_set() or runtime.models is None:
             reason = runtime.failure or "models are still loading"
             raise ServiceError(503, None, reason, {"Retry-After": str(settings.retry_after_s)})
+        timeout = ServiceError(
+            504, None, f"the request took longer than its {settings.request_timeout_s:g} s "
+            "deadline (imagine serve --request-timeout); the work was abandoned"
+        )
         try:
-            body, media, headers = await runtime.pool.run(run_job, job, runtime.models, grid)
+            # shield: on timeout the job keeps its pool slot until it stops at its next stage
+            # (the pool frees the slot itself), rather than being cancelled mid-kernel.
+            task = asyncio.ensure_future(runtime.pool.run(run_job, job, runtime.models, grid))
+            # An abandoned job's late DeadlineExceeded is expected: retrieve it, so asyncio
+            # does not log it as lost.
+            task.add_done_callback(lambda t: t.cancelled() or t.exception())
+            body, media, headers = await asyncio.wait_for(
+                asyncio.shield(task), timeout=max(0.0, deadline - time.monotonic())
+            )
         except PoolFull as exc:
             raise ServiceError(
                 503, None, f"busy: {exc}", {"Retry-After": str(settings.retry_after_s)}
             ) from None
+        except (TimeoutError, DeadlineExceeded):
+            raise timeout from None
         return Response(content=body, media_type=media, headers=headers)
 
     return app

@@ -80,6 +80,26 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="size limit per uploaded file in MB; larger files get 413 (20)",
     )
     serve.add_argument(
+        "--request-timeout",
+        type=_positive(float, 0.001),
+        default=10.0,
+        help="seconds a POST /plan may take from arrival, queue included; then 504 and the "
+        "worker abandons the job at its next stage (10)",
+    )
+    serve.add_argument(
+        "--max-stereo-mpx",
+        type=_positive(float, 0.001),
+        default=4.0,
+        help="largest stereo / segmentation image in megapixels, larger is 422 (4)",
+    )
+    serve.add_argument(
+        "--max-parsing",
+        type=_positive(int, 1),
+        default=None,
+        help="POST /plan requests accepted at once, uploads included (default workers + queue "
+        "+ 2); more get 503 before their body is read",
+    )
+    serve.add_argument(
         "--log-level",
         choices=("critical", "error", "warning", "info", "debug"),
         default="info",
@@ -150,6 +170,9 @@ def run_serve(args: argparse.Namespace) -> int:
         queue=args.queue,
         max_upload_mb=args.max_upload_mb,
         torch_threads=args.torch_threads or None,
+        request_timeout_s=args.request_timeout,
+        max_stereo_mpx=args.max_stereo_mpx,
+        max_parsing=args.max_parsing,
     )
     # The service's own messages (model loading) in uvicorn's style, at uvicorn's level.
     logging.basicConfig(

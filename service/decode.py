@@ -7,26 +7,41 @@ a multiple of 16 bytes, NaN points, a label count that does not match the scan).
 
 from __future__ import annotations
 
+import functools
+import io
 import math
+import warnings
 from enum import StrEnum
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from perception.grid import GridSpec
-from perception.io import Calib, parse_calib_text
-from perception.labels import CITYSCAPES_RGB, cityscapes_to_train, raw_to_train, rgb_to_train
+from perception.io import Calib, calib_from_fields, parse_calib_fields, validate_calib
+from perception.labels import (
+    CITYSCAPES_RGB,
+    DECODE_RGB,
+    DECODE_TRAIN,
+    cityscapes_to_train,
+    looks_like_train_ids,
+    raw_to_train,
+)
 from perception.render import decode_bev
 from service.errors import ServiceError
 
 __all__ = [
     "LabelsFormat",
     "sniff_image",
+    "check_image_header",
+    "image_dimensions",
+    "MIN_IMAGE_SIDE",
     "decode_image",
     "decode_label_image",
     "decode_scan",
     "decode_point_labels",
     "decode_calib",
+    "decode_calib_fields",
     "decode_bev_image",
     "parse_xy",
 ]
@@ -67,48 +82,60 @@ MAX_IMAGE_PIXELS = 40_000_000
 """Images above this many pixels are refused before decoding (a small file can hold a huge
 image; KITTI frames have 0.47 Mpx)."""
 
-_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+MIN_IMAGE_SIDE = 16
+"""Images need at least this many pixels on each side: the segmentation network's kernels and
+the stereo matcher's windows need room (smaller inputs crashed the segmenter)."""
 
 
 def image_dimensions(data: bytes, kind: str) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR or a JPEG's SOF header, without decoding; None if
-    the header cannot be read (the decoder then reports the file as corrupt)."""
-    if kind == "png":
-        if len(data) < 24 or data[12:16] != b"IHDR":
-            return None
-        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-    i = 2
-    while i + 9 < len(data):  # JPEG: walk the marker segments up to the frame header
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        length = int.from_bytes(data[i + 2 : i + 4], "big")
-        if marker in _JPEG_SOF:
-            h = int.from_bytes(data[i + 5 : i + 7], "big")
-            w = int.from_bytes(data[i + 7 : i + 9], "big")
-            return w, h
-        i += 2 + length
-    return None
+    """(width, height) from the image header, without decoding the pixels (Pillow reads the
+    header lazily and walks JPEG markers as the standard allows, fill bytes included); None if
+    no header can be read."""
+    del kind  # Pillow identifies the format itself
+    try:
+        with warnings.catch_warnings():
+            # Our own pixel limit is the check; Pillow's bomb warning says nothing new.
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as im:
+                w, h = im.size
+    except Image.DecompressionBombError:
+        return (1 << 20, 1 << 20)  # far over any limit: reported as too large
+    except (OSError, ValueError, SyntaxError):
+        return None
+    return int(w), int(h)
 
 
-def _imdecode(data: bytes, field: str, flags: int) -> np.ndarray:
+def check_image_header(
+    data: bytes, field: str, max_pixels: int = MAX_IMAGE_PIXELS
+) -> tuple[int, int]:
+    """(width, height) of a PNG/JPEG upload from its header, or a ServiceError naming
+    ``field``: 415 for another format, 422 for no readable header, a side under
+    ``MIN_IMAGE_SIDE`` or more than ``max_pixels`` pixels. Nothing is decoded."""
     kind = sniff_image(data)
     if kind is not None and kind not in _SUPPORTED_IMAGES:
         raise ServiceError(415, field, f"{kind.upper()} is not supported: send a PNG or JPEG")
     if kind is None:
         raise ServiceError(422, field, "not a PNG or JPEG image (unrecognised leading bytes)")
     dims = image_dimensions(data, kind)
-    if dims is not None and dims[0] * dims[1] > MAX_IMAGE_PIXELS:
+    if dims is None:
+        raise ServiceError(422, field, f"the {kind.upper()} header cannot be read (corrupt?)")
+    w, h = dims
+    if min(w, h) < MIN_IMAGE_SIDE:
         raise ServiceError(
-            422,
-            field,
-            f"image is {dims[0]}x{dims[1]} px, over the {MAX_IMAGE_PIXELS / 1e6:.0f} Mpx limit",
+            422, field, f"image is {w}x{h} px; images need at least {MIN_IMAGE_SIDE} px a side"
         )
+    if w * h > max_pixels:
+        raise ServiceError(
+            422, field, f"image is {w}x{h} px, over the {max_pixels / 1e6:g} Mpx limit"
+        )
+    return w, h
+
+
+def _imdecode(data: bytes, field: str, flags: int) -> np.ndarray:
+    check_image_header(data, field)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None or img.size == 0:
+        kind = sniff_image(data) or "image"
         raise ServiceError(422, field, f"could not decode the {kind.upper()} image (corrupt?)")
     return img
 
@@ -119,27 +146,48 @@ def decode_image(data: bytes, field: str) -> np.ndarray:
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
-def _colour_lut_decode(rgb: np.ndarray, palette_to_ids) -> np.ndarray:
-    # A labels image has few distinct colours: decode each once, then index back.
+@functools.cache
+def _colour_lut(palette: str) -> np.ndarray:
+    """(2**24,) uint8: packed 0xRRGGBB -> SemanticKITTI train id, by nearest palette colour
+    within 30 (Euclidean RGB), 0 beyond; built once per palette, 16 MB. Only the cube around
+    each palette colour can be within the tolerance, so only those cubes are computed."""
+    if palette == "kitti":
+        colours, ids = DECODE_RGB.astype(np.int64), DECODE_TRAIN.astype(np.uint8)
+    else:
+        colours = CITYSCAPES_RGB.astype(np.int64)
+        ids = cityscapes_to_train(np.arange(len(colours)))
+    tol = 30
+    lut = np.zeros(1 << 24, np.uint8)
+    best = np.full(1 << 24, np.iinfo(np.uint16).max, np.uint16)
+    off = np.arange(-tol, tol + 1)
+    dr, dg, db = np.meshgrid(off, off, off, indexing="ij")
+    d2 = (dr**2 + dg**2 + db**2).ravel()
+    inside = d2 <= tol * tol
+    dr, dg, db, d2 = dr.ravel()[inside], dg.ravel()[inside], db.ravel()[inside], d2[inside]
+    for (r, g, b), k in zip(colours, ids, strict=True):
+        rr, gg, bb = r + dr, g + dg, b + db
+        ok = (rr >= 0) & (rr < 256) & (gg >= 0) & (gg < 256) & (bb >= 0) & (bb < 256)
+        key = (rr[ok] << 16) | (gg[ok] << 8) | bb[ok]
+        closer = d2[ok] < best[key]  # strict: ties keep the earlier palette entry
+        best[key[closer]] = d2[ok][closer]
+        lut[key[closer]] = k
+    lut.setflags(write=False)
+    return lut
+
+
+def _colour_lut_decode(rgb: np.ndarray, palette: str) -> np.ndarray:
+    # One lookup per pixel on the packed colour: memory is O(pixels), whatever the colours.
     packed = (
         (rgb[..., 0].astype(np.int32) << 16) | (rgb[..., 1].astype(np.int32) << 8) | rgb[..., 2]
     )
-    uniq, inverse = np.unique(packed.reshape(-1), return_inverse=True)
-    colours = np.stack([(uniq >> 16) & 255, (uniq >> 8) & 255, uniq & 255], axis=1)
-    ids = palette_to_ids(colours)
-    return ids[inverse].reshape(rgb.shape[:2]).astype(np.uint8)
+    return _colour_lut(palette)[packed]
 
 
-def _cityscapes_rgb_to_train(colours: np.ndarray, tolerance: float = 30.0) -> np.ndarray:
-    palette = CITYSCAPES_RGB.astype(np.int64)
-    d2 = ((colours[:, None, :].astype(np.int64) - palette[None]) ** 2).sum(-1)
-    best = d2.argmin(1)
-    cs = np.where(d2[np.arange(len(colours)), best] <= tolerance**2, best, 255)
-    return cityscapes_to_train(cs)
-
-
-def decode_label_image(data: bytes, field: str, fmt: LabelsFormat) -> np.ndarray:
-    """A per-pixel labels image -> (H, W) uint8 SemanticKITTI train ids (0 = none)."""
+def decode_label_image(
+    data: bytes, field: str, fmt: LabelsFormat, notes: list[str] | None = None
+) -> np.ndarray:
+    """A per-pixel labels image -> (H, W) uint8 SemanticKITTI train ids (0 = none). A
+    ``kitti_raw`` image that holds learning ids 0..19 instead is read as such, with a note."""
     img = _imdecode(data, field, cv2.IMREAD_UNCHANGED)
     grey = img.ndim == 2 or (
         img.ndim == 3 and img.shape[2] >= 3 and bool(np.all(img[..., 0:1] == img[..., 1:3]))
@@ -154,6 +202,13 @@ def decode_label_image(data: bytes, field: str, fmt: LabelsFormat) -> np.ndarray
             )
         ids = img if img.ndim == 2 else img[..., 0]
         if fmt is LabelsFormat.KITTI_RAW:
+            if looks_like_train_ids(ids):
+                if notes is not None:
+                    notes.append(
+                        f"{field} holds learning ids 0..19, not raw SemanticKITTI ids: read "
+                        "them as learning (train) ids"
+                    )
+                return ids.astype(np.uint8)
             return raw_to_train(ids.astype(np.uint32))
         return cityscapes_to_train(ids)
     if img.dtype != np.uint8:
@@ -162,8 +217,8 @@ def decode_label_image(data: bytes, field: str, fmt: LabelsFormat) -> np.ndarray
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     rgb = np.ascontiguousarray(img[..., :3][..., ::-1])
     if fmt is LabelsFormat.KITTI_RGB:
-        return _colour_lut_decode(rgb, rgb_to_train)
-    return _colour_lut_decode(rgb, _cityscapes_rgb_to_train)
+        return _colour_lut_decode(rgb, "kitti")
+    return _colour_lut_decode(rgb, "cityscapes")
 
 
 def decode_scan(data: bytes, field: str = "scan") -> np.ndarray:
@@ -198,16 +253,28 @@ def decode_point_labels(data: bytes, n_points: int, field: str = "labels") -> np
     return labels
 
 
-def decode_calib(data: bytes, field: str = "calib") -> Calib:
-    """KITTI calib.txt bytes -> ``Calib``."""
+def decode_calib_fields(data: bytes, field: str = "calib") -> dict[str, np.ndarray]:
+    """KITTI calibration bytes (odometry, object or raw layout) -> its matrices
+    (``perception.io.parse_calib_fields``); Tr may be absent."""
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise ServiceError(422, field, "not UTF-8 text (expected a KITTI calib.txt)") from None
     try:
-        return parse_calib_text(text, source=field)
+        return parse_calib_fields(text, source=field)
     except ValueError as exc:
         raise ServiceError(422, field, str(exc)) from None
+
+
+def decode_calib(data: bytes, field: str = "calib") -> Calib:
+    """KITTI calibration bytes -> a validated ``Calib`` (Tr required)."""
+    fields = decode_calib_fields(data, field)
+    try:
+        calib = calib_from_fields(fields, field)
+        validate_calib(calib, field)
+    except ValueError as exc:
+        raise ServiceError(422, field, str(exc)) from None
+    return calib
 
 
 def decode_bev_image(data: bytes, grid: GridSpec, field: str = "bev") -> tuple[np.ndarray, np.ndarray]:

@@ -68,6 +68,7 @@ __all__ = [
     "PlanOutcome",
     "Models",
     "Timer",
+    "DeadlineExceeded",
     "build_bev",
     "plan",
     "path_length_m",
@@ -150,14 +151,30 @@ class Models:
     stereo_error: str | None = "not loaded"
 
 
-class Timer:
-    """Wall-clock milliseconds per named stage (``with timer("bev"): ...``)."""
+class DeadlineExceeded(Exception):
+    """The request's deadline passed before a stage could start (the app answers 504)."""
 
-    def __init__(self) -> None:
+
+class Timer:
+    """Wall-clock milliseconds per named stage (``with timer("bev"): ...``).
+
+    With a ``deadline`` (``time.monotonic()`` seconds), a stage that would start after it
+    raises ``DeadlineExceeded`` instead: work is abandoned between stages, so a worker is
+    free again at most one stage after the deadline (stage sizes are bounded by the input
+    limits).
+    """
+
+    def __init__(self, deadline: float | None = None) -> None:
         self.ms: dict[str, float] = {}
+        self.deadline = deadline
+
+    def check(self, stage: str) -> None:
+        if self.deadline is not None and time.monotonic() > self.deadline:
+            raise DeadlineExceeded(f"the request's deadline passed before '{stage}'")
 
     @contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
+        self.check(stage)
         t0 = time.perf_counter()
         try:
             yield
@@ -201,6 +218,7 @@ class PlanOutcome:
     trust: TrustConfig | None = None
     footprint: Footprint = Footprint()
     corner_cutting: bool = True
+    observed_share: float | None = None
 
     @property
     def status(self) -> str:
@@ -316,10 +334,43 @@ def path_length_m(path: list[tuple[int, int]], resolution: float) -> float:
     return float(np.where(d == 2, math.sqrt(2.0), 1.0).sum() * resolution)
 
 
+MIN_OBSERVED_CELLS = 200
+"""Fewer observed cells than this (8 m2) is 'almost nothing observed' (a note)."""
+MOSTLY_IMAGINED = 0.9
+"""A hull more than this share unobserved is 'mostly imagined' (a note; real SemanticKITTI scans
+leave 60-75 % of the hull unobserved)."""
+
+
+def input_notes(classes: np.ndarray, mask: np.ndarray) -> tuple[float | None, list[str]]:
+    """Observed share of the hull (observed / (observed + to inpaint); None without any
+    observation) and notes for degenerate but legal maps."""
+    observed = int(np.count_nonzero(classes))
+    hull = observed + int(np.count_nonzero(mask & (classes == 0)))
+    notes: list[str] = []
+    if observed < MIN_OBSERVED_CELLS:
+        notes.append(
+            f"almost nothing was observed ({observed} cells of {classes.size}): the map is a "
+            "guess; check the input (calibration, labels, point count)"
+        )
+    share = observed / hull if hull else None
+    if share is not None and 1 - share > MOSTLY_IMAGINED:
+        notes.append(
+            f"the map is mostly imagined: {100 * (1 - share):.0f} % of the observed area's hull "
+            "was not seen"
+        )
+    return share, notes
+
+
 def plan(
-    inp: SensorInput, query: PlanQuery, models: Models, grid: GridSpec, timer: Timer
+    inp: SensorInput,
+    query: PlanQuery,
+    models: Models,
+    grid: GridSpec,
+    timer: Timer,
+    notes: list[str] | None = None,
 ) -> PlanOutcome:
-    """Run the pipeline on one decoded input. Raises ``ServiceError`` for client problems."""
+    """Run the pipeline on one decoded input. Raises ``ServiceError`` for client problems;
+    ``notes`` (about the input) are carried into the outcome."""
     # Check the endpoints before any heavy stage: a goal outside the map fails fast.
     goal_cell = _cell_of(grid, query.goal, "goal")
     start_xy = query.start if query.start is not None else (0.0, 0.0)
@@ -333,8 +384,19 @@ def plan(
         )
 
     input_classes, input_mask = build_bev(inp, models, grid, timer)
+    notes = list(notes or [])
+    observed_share, more = input_notes(input_classes, input_mask)
+    notes += more
+    # An endpoint on an observed obstacle fails whatever is imagined: say so before inpainting.
+    seen = cell_sources(input_classes, input_classes)
+    early = seen == CellSource.OBSERVED_OBSTACLE
+    if query.start is None:
+        early[start_cell] = False
+    for name, cell, xy in (("start", start_cell, start_xy), ("goal", goal_cell, query.goal)):
+        if early[cell]:
+            _endpoint(name, cell, xy, grid, early, seen, input_classes,
+                      np.zeros(grid.shape, np.float32), query.unknown, [])
     model_info: tuple[str, str] | None = None
-    notes: list[str] = []
     trust: TrustConfig | None = None
     if query.unknown is UnknownMode.INPAINT:
         with timer("inpaint"):
@@ -405,5 +467,6 @@ def plan(
         trust=trust,
         footprint=query.footprint,
         corner_cutting=query.corner_cutting,
+        observed_share=observed_share,
     )
 

@@ -21,13 +21,15 @@ from functools import lru_cache
 import numpy as np
 
 from perception.grid import GridSpec
-from perception.io import Calib, kitti_image_size
-from perception.labels import raw_to_train
+from perception.io import Calib, calib_from_fields, kitti_image_size, validate_calib
+from perception.labels import looks_like_train_ids, raw_to_train
 from perception.synth.stereo import kitti_calib
 from service.decode import (
+    MAX_IMAGE_PIXELS,
     LabelsFormat,
+    check_image_header,
     decode_bev_image,
-    decode_calib,
+    decode_calib_fields,
     decode_image,
     decode_label_image,
     decode_point_labels,
@@ -96,6 +98,8 @@ class PlanJob:
     fmt: OutputFormat = OutputFormat.JSON
     include: frozenset[str] = field(default_factory=frozenset)
     labels_format: LabelsFormat = LabelsFormat.KITTI_RAW
+    max_stereo_pixels: int = 4_000_000  # per image the stereo matcher / segmenter processes
+    deadline: float | None = None  # time.monotonic() after which the work is abandoned
 
 
 @lru_cache(maxsize=1)
@@ -177,10 +181,31 @@ def parse_include(text: str | None) -> frozenset[str]:
     return frozenset(items)
 
 
-def _calib_of(files: dict[str, Upload]) -> tuple[Calib, str]:
-    if "calib" in files:
-        return decode_calib(files["calib"].data), "upload"
-    return default_calib(), DEFAULT_CALIB_NAME
+def _calib_of(files: dict[str, Upload], kind: str, notes: list[str]) -> tuple[Calib, str]:
+    """The request's calibration, validated; a stereo-only request may omit Tr (the nominal
+    mount of the default calibration then places its points), a scan may not."""
+    if "calib" not in files:
+        return default_calib(), DEFAULT_CALIB_NAME
+    fields = decode_calib_fields(files["calib"].data)
+    has_tr = "Tr" in fields
+    if not has_tr and kind != "stereo":
+        raise ServiceError(
+            422,
+            "calib",
+            "no velodyne -> camera transform (Tr, Tr_velo_to_cam, or R and T of "
+            "calib_velo_to_cam): a scan needs it to meet the image and the grid",
+        )
+    try:
+        calib = calib_from_fields(fields, "calib", default_tr=default_calib().Tr)
+        validate_calib(calib, "calib", check_tr=has_tr)
+    except ValueError as exc:
+        raise ServiceError(422, "calib", str(exc)) from None
+    if not has_tr:
+        notes.append(
+            "calib has no velodyne -> camera transform (Tr): the stereo points were placed in "
+            "the grid with the nominal KITTI camera mount of the default calibration"
+        )
+    return calib, "upload"
 
 
 def _check_same_size(a: np.ndarray, b: np.ndarray, field_name: str, other: str) -> None:
@@ -193,29 +218,55 @@ def _check_same_size(a: np.ndarray, b: np.ndarray, field_name: str, other: str) 
         )
 
 
-def decode_input(job: PlanJob, grid: GridSpec) -> tuple[SensorInput, str | None]:
-    """Decode the uploads of a checked job -> (sensor input, calib source or None)."""
+def check_image_sizes(files: dict[str, Upload], kind: str, max_stereo_pixels: int) -> None:
+    """Every image upload's size from its header, before any decoding: at least
+    ``MIN_IMAGE_SIDE`` a side, at most ``max_stereo_pixels`` for the images the stereo matcher
+    or the segmenter must process (422 naming the field)."""
+    for name in ("left", "right", "labels"):
+        up = files.get(name)
+        if up is None or (name == "labels" and sniff_image(up.data) is None):
+            continue  # a lidar .label is not an image
+        limit = max_stereo_pixels if kind in ("stereo", "lidar") else MAX_IMAGE_PIXELS
+        check_image_header(up.data, name, max_pixels=limit)
+
+
+def _labels_note(share_unlabelled: float, what: str, notes: list[str]) -> None:
+    if share_unlabelled > 0.5:
+        notes.append(
+            f"{100 * share_unlabelled:.0f} % of the {what} carry no usable class (unlabelled, "
+            "moving or unknown ids) and were dropped"
+        )
+
+
+def decode_input(
+    job: PlanJob, grid: GridSpec, notes: list[str] | None = None
+) -> tuple[SensorInput, str | None]:
+    """Decode the uploads of a checked job -> (sensor input, calib source or None); notes
+    about legal but doubtful input are appended to ``notes``."""
+    notes = [] if notes is None else notes
     files = job.files
     kind = input_kind(set(files))
     if kind == "bev":
         classes, mask = decode_bev_image(files["bev"].data, grid)
         return BevInput(classes=classes, mask=mask), None
-    calib, source = _calib_of(files)
+    check_image_sizes(files, kind, job.max_stereo_pixels)
+    calib, source = _calib_of(files, kind, notes)
     left = decode_image(files["left"].data, "left") if "left" in files else None
     if kind == "stereo":
         right = decode_image(files["right"].data, "right")
         _check_same_size(left, right, "right", "left")
         pixel = None
         if "labels" in files:
-            pixel = decode_label_image(files["labels"].data, "labels", job.labels_format)
+            pixel = decode_label_image(files["labels"].data, "labels", job.labels_format, notes)
             _check_same_size(left, pixel, "labels", "left")
+            _labels_note(float(np.mean(pixel == 0)), "labels image's pixels", notes)
         return StereoInput(left=left, right=right, pixel_train=pixel, calib=calib), source
     points = decode_scan(files["scan"].data)
     point_train = pixel = None
     if "labels" in files:
         data = files["labels"].data
         if left is not None and sniff_image(data) is not None:
-            pixel = decode_label_image(data, "labels", job.labels_format)
+            pixel = decode_label_image(data, "labels", job.labels_format, notes)
             _check_same_size(left, pixel, "labels", "left")
         elif left is not None:
             raise ServiceError(
@@ -225,7 +276,16 @@ def decode_input(job: PlanJob, grid: GridSpec) -> tuple[SensorInput, str | None]
                 "(or leave labels out to segment the image)",
             )
         else:
-            point_train = raw_to_train(decode_point_labels(data, len(points)))
+            raw = decode_point_labels(data, len(points))
+            if looks_like_train_ids(raw):
+                point_train = (raw & 0xFFFF).astype(np.uint8)
+                notes.append(
+                    "labels hold learning ids 0..19, not raw SemanticKITTI ids: read them as "
+                    "learning (train) ids"
+                )
+            else:
+                point_train = raw_to_train(raw)
+            _labels_note(float(np.mean(point_train == 0)), "scan's points", notes)
     size = (left.shape[1], left.shape[0]) if left is not None else kitti_image_size(calib.focal)
     lidar = LidarInput(
         points=points,
@@ -241,10 +301,11 @@ def decode_input(job: PlanJob, grid: GridSpec) -> tuple[SensorInput, str | None]
 def run_job(job: PlanJob, models: Models, grid: GridSpec) -> tuple[bytes, str, dict[str, str]]:
     """One request's whole CPU work (in a worker thread) -> (body, media type, headers)."""
     t0 = time.perf_counter()
-    timer = Timer()
+    timer = Timer(deadline=job.deadline)
+    notes: list[str] = []
     with timer("decode"):
-        inp, calib_source = decode_input(job, grid)
-    out = plan(inp, job.query, models, grid, timer)
+        inp, calib_source = decode_input(job, grid, notes)
+    out = plan(inp, job.query, models, grid, timer, notes)
     out.calib_source = calib_source
     panel = None
     if job.fmt is OutputFormat.PNG or "panel" in job.include:

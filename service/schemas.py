@@ -218,7 +218,17 @@ class PlanResponse(BaseModel):
     model: ModelInfo | None = Field(description="Inpainting model used (unknown=inpaint).")
     calib: CalibInfo | None = Field(description="Calibration used (stereo and lidar input).")
     timings_ms: dict[str, float] = Field(description="Wall-clock per stage, milliseconds.")
-    notes: list[str] = Field(default_factory=list)
+    observed_share: float | None = Field(
+        default=None,
+        description=(
+            "Observed cells / (observed cells + cells to inpaint): how much of the hull the "
+            "sensor saw (null when nothing was observed)."
+        ),
+    )
+    notes: list[str] = Field(
+        default_factory=list,
+        description="Doubtful but legal input, endpoints in imagined obstacles, assumptions made.",
+    )
 
 
 class ErrorDetail(BaseModel):
@@ -371,5 +381,6 @@ def build_response(
         model=ModelInfo(name=out.model[0], version=out.model[1]) if out.model else None,
         calib=_calib_info(out.calib, out.calib_source or "upload") if out.calib else None,
         timings_ms={k: round(v, 3) for k, v in out.timings_ms.items()},
+        observed_share=None if out.observed_share is None else round(out.observed_share, 4),
         notes=out.notes,
     )

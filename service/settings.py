@@ -62,7 +62,43 @@ class ServiceSettings(BaseModel):
     warmup: bool = Field(
         default=True, description="Run one tiny plan at start-up so the first request is fast."
     )
+    request_timeout_s: float = Field(
+        default=10.0,
+        gt=0,
+        le=3600,
+        description=(
+            "Deadline per POST /plan, from arrival (queue time included): the client gets 504 "
+            "then, and the worker abandons the job at its next stage."
+        ),
+    )
+    max_stereo_mpx: float = Field(
+        default=4.0,
+        gt=0,
+        le=40,
+        description=(
+            "Largest image (megapixels) the stereo matcher and the segmenter take; larger "
+            "images are a 422 before decoding (KITTI frames have 0.47 Mpx)."
+        ),
+    )
+    max_parsing: int | None = Field(
+        default=None,
+        ge=1,
+        le=4096,
+        description=(
+            "POST /plan requests accepted at once, body upload included (None: workers + "
+            "queue + 2). More get 503 before their body is read, which bounds the temporary "
+            "upload bytes to this times the request size limit."
+        ),
+    )
 
     @property
     def max_upload_bytes(self) -> int:
         return int(self.max_upload_mb * MB)
+
+    @property
+    def max_stereo_pixels(self) -> int:
+        return int(self.max_stereo_mpx * 1e6)
+
+    @property
+    def inflight_limit(self) -> int:
+        return self.max_parsing or (self.workers + self.queue + 2)

@@ -6,9 +6,12 @@ Every reader validates sizes and names the file in its error; every writer is at
 from perception.io.calib import (
     CALIB_KEYS,
     Calib,
+    calib_from_fields,
     format_calib_text,
+    parse_calib_fields,
     parse_calib_text,
     read_calib,
+    validate_calib,
     write_calib,
 )
 from perception.io.image import image_size, read_disparity_png, read_image, write_image
@@ -51,6 +54,7 @@ from perception.io.voxels import (
 
 __all__ = [
     "CALIB_KEYS", "Calib", "format_calib_text", "parse_calib_text", "read_calib", "write_calib",
+    "parse_calib_fields", "calib_from_fields", "validate_calib",
     "image_size", "read_disparity_png", "read_image", "write_image",
     "cam_poses_from_velo", "read_poses", "read_times", "velo_poses", "write_poses", "write_times",
     "join_label", "read_labels", "read_scan", "scan_point_count", "split_label", "write_labels",

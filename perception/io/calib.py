@@ -1,5 +1,8 @@
 """KITTI ``calib.txt``: projection matrices P0..P3 and the velodyne -> cam0 transform Tr.
 
+Also read: the KITTI object layout (``R0_rect`` + ``Tr_velo_to_cam``; R0 is applied) and the raw
+layout (``calib_cam_to_cam`` + ``calib_velo_to_cam``), see ``parse_calib_fields``.
+
 Five lines ``KEY: v1 ... v12`` (row-major 3x4). P_i maps points in the rectified cam0 frame
 (x right, y down, z forward) to pixels of camera i; Tr maps velodyne points to rectified cam0.
 A velodyne point reaches pixels as ``P_i . Tr . X`` (Tr first).
@@ -20,6 +23,9 @@ __all__ = [
     "read_calib",
     "write_calib",
     "parse_calib_text",
+    "parse_calib_fields",
+    "calib_from_fields",
+    "validate_calib",
     "format_calib_text",
     "CALIB_KEYS",
 ]
@@ -131,8 +137,27 @@ def _points3(xyz: np.ndarray) -> np.ndarray:
     return a[:, :3]
 
 
-def parse_calib_text(text: str, source: str = "calib") -> Calib:
-    """Parse the text of a ``calib.txt`` -> ``Calib``. ``source`` names it in errors."""
+# Raw KITTI (calib_cam_to_cam.txt + calib_velo_to_cam.txt) spellings of the same matrices.
+_RAW_P = {f"P_rect_0{i}": f"P{i}" for i in range(4)}
+_SHAPES = {"R0_rect": (3, 3), "R_rect_00": (3, 3), "R": (3, 3), "T": (3,)}
+
+
+def parse_calib_fields(text: str, source: str = "calib") -> dict[str, np.ndarray]:
+    """The matrices of a KITTI calibration text -> {"P0".."P3", "Tr"?, "R0"?} (float64).
+
+    Accepted layouts, also concatenated (a client may send the two raw files as one):
+
+    * odometry ``calib.txt``: ``P0..P3`` and ``Tr`` (velodyne -> rectified cam0); ``Tr`` may be
+      absent (the colour odometry calibration has none);
+    * object ``calib/XXXXXX.txt``: ``P0..P3``, ``R0_rect`` (3x3) and ``Tr_velo_to_cam``, which
+      maps velodyne points to the *unrectified* cam0, so the rectifying rotation is returned
+      as ``R0`` (``calib_from_fields`` applies it);
+    * raw ``calib_cam_to_cam.txt`` (``P_rect_00..03``, ``R_rect_00``) and
+      ``calib_velo_to_cam.txt`` (``R`` 3x3, ``T`` 3).
+
+    Unknown keys (``K_02``, ``Tr_imu_to_velo``, ``calib_time``, ...) are ignored.
+    ValueError naming ``source``, the line and the key for anything malformed.
+    """
     values: dict[str, np.ndarray] = {}
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
@@ -140,31 +165,106 @@ def parse_calib_text(text: str, source: str = "calib") -> Calib:
             continue
         if ":" not in line:
             raise ValueError(
-                f"{source} line {lineno}: expected 'KEY: 12 numbers', got {line[:40]!r}"
+                f"{source} line {lineno}: expected 'KEY: numbers', got {line[:40]!r}"
             )
         key, rest = line.split(":", 1)
         key = key.strip()
-        if key in _TR_ALIASES:
-            key = "Tr"
-        if key not in CALIB_KEYS:
-            continue  # other keys (e.g. R0_rect in raw KITTI) are not used by the odometry set
+        key = "Tr" if key in _TR_ALIASES else _RAW_P.get(key, key)
+        if key not in (*CALIB_KEYS, *_SHAPES):
+            continue
         try:
             nums = np.array([float(v) for v in rest.split()], dtype=np.float64)
         except ValueError:
             raise ValueError(
                 f"{source} line {lineno}: {key} has a value that is not a number"
             ) from None
-        if nums.size != 12:
-            raise ValueError(f"{source} line {lineno}: {key} has {nums.size} values, expected 12")
+        shape = _SHAPES.get(key, (3, 4))
+        if nums.size != int(np.prod(shape)):
+            raise ValueError(
+                f"{source} line {lineno}: {key} has {nums.size} values, expected "
+                f"{int(np.prod(shape))}"
+            )
         if key in values:
             raise ValueError(f"{source} line {lineno}: {key} given twice")
-        values[key] = nums.reshape(3, 4)
-    missing = [k for k in CALIB_KEYS if k not in values]
+        values[key] = nums.reshape(shape)
+    if "R" in values or "T" in values:
+        if not ("R" in values and "T" in values):
+            raise ValueError(f"{source}: calib_velo_to_cam needs both R and T")
+        if "Tr" in values:
+            raise ValueError(f"{source}: both Tr and R/T given for the velodyne -> camera transform")
+        values["Tr"] = np.column_stack([values.pop("R"), values.pop("T")])
+    rect = [k for k in ("R0_rect", "R_rect_00") if k in values]
+    if len(rect) > 1:
+        raise ValueError(f"{source}: both R0_rect and R_rect_00 given")
+    if rect:
+        values["R0"] = values.pop(rect[0])
+    missing = [k for k in ("P0", "P1", "P2", "P3") if k not in values]
     if missing:
         raise ValueError(
-            f"{source}: missing key(s) {', '.join(missing)} (need {' '.join(CALIB_KEYS)})"
+            f"{source}: missing key(s) {', '.join(missing)} (need P0..P3, and Tr for a scan)"
         )
-    return Calib(**values)
+    return values
+
+
+def calib_from_fields(
+    fields: dict[str, np.ndarray], source: str = "calib", default_tr: np.ndarray | None = None
+) -> Calib:
+    """Matrices from ``parse_calib_fields`` -> ``Calib``: the rectifying rotation ``R0`` (object
+    and raw layouts) is folded into Tr (``Tr = R0 . Tr``, so Tr maps to the rectified cam0 as
+    in the odometry layout); a missing Tr is ``default_tr`` when given, else a ValueError."""
+    tr = fields.get("Tr")
+    if tr is None:
+        if default_tr is None:
+            raise ValueError(f"{source}: missing key Tr (the velodyne -> camera transform)")
+        tr = np.asarray(default_tr, np.float64)
+    elif "R0" in fields:
+        tr = fields["R0"] @ tr
+    return Calib(P0=fields["P0"], P1=fields["P1"], P2=fields["P2"], P3=fields["P3"], Tr=tr)
+
+
+def parse_calib_text(text: str, source: str = "calib") -> Calib:
+    """Parse a KITTI calibration text (any layout of ``parse_calib_fields``) -> ``Calib``; Tr
+    is required. ``source`` names it in errors."""
+    return calib_from_fields(parse_calib_fields(text, source), source)
+
+
+def validate_calib(calib: Calib, source: str = "calib", check_tr: bool = True) -> None:
+    """Refuse geometry no camera has, naming the key: ValueError for values beyond 1e7, a
+    colour camera without positive focal lengths or with a singular K, P3 not to the right of P2
+    (baseline <= 0 or over 10 m), and (``check_tr``) a Tr whose rotation is not a rotation
+    (orthonormal to 1e-2, determinant +1) or whose translation is over 100 m."""
+    for key in CALIB_KEYS:
+        m = getattr(calib, key)
+        if np.abs(m).max() > 1e7:
+            raise ValueError(f"{source}: {key} has values beyond 1e7 ({np.abs(m).max():.3g})")
+    for key in ("P2", "P3"):
+        p = getattr(calib, key)
+        if not (p[0, 0] > 0 and p[1, 1] > 0):
+            raise ValueError(
+                f"{source}: {key} needs positive focal lengths, got fx {p[0, 0]:g}, fy {p[1, 1]:g}"
+            )
+        k = p[:, :3]
+        if np.linalg.cond(k) > 1e12 or abs(k[2, 2]) < 1e-9:
+            raise ValueError(f"{source}: {key}'s camera matrix K is singular")
+    if not abs(calib.P2[0, 0] - calib.P3[0, 0]) <= 1e-3 * calib.P2[0, 0]:
+        raise ValueError(
+            f"{source}: P2 and P3 have different focal lengths ({calib.P2[0, 0]:g} vs "
+            f"{calib.P3[0, 0]:g}): not a rectified pair"
+        )
+    b = calib.baseline
+    if not (0 < b <= 10):
+        raise ValueError(
+            f"{source}: P3 must lie right of P2 with a baseline in (0, 10] m, got {b:g} m "
+            "(P2 and P3 swapped?)"
+        )
+    if check_tr:
+        r, t = calib.Tr[:, :3], calib.Tr[:, 3]
+        if not np.allclose(r @ r.T, np.eye(3), atol=1e-2) or np.linalg.det(r) <= 0:
+            raise ValueError(
+                f"{source}: Tr's 3x3 part is not a rotation (orthonormal, determinant +1)"
+            )
+        if np.linalg.norm(t) > 100:
+            raise ValueError(f"{source}: Tr's translation is {np.linalg.norm(t):.3g} m (over 100)")
 
 
 def format_calib_text(calib: Calib) -> str:

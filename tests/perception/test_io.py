@@ -221,7 +221,7 @@ def test_calib_errors() -> None:
         parse_calib_text(short)
     with pytest.raises(ValueError, match="not a number"):
         parse_calib_text(SEQ00_CALIB.replace("P3: 7.188560000000e+02", "P3: abc"))
-    with pytest.raises(ValueError, match="expected 'KEY: 12 numbers'"):
+    with pytest.raises(ValueError, match="expected 'KEY: numbers'"):
         parse_calib_text("hello world\n")
     with pytest.raises(ValueError, match=r"Calib.P0 must be \(3, 4\)"):
         Calib(np.eye(3), np.eye(3, 4), np.eye(3, 4), np.eye(3, 4), np.eye(3, 4))
@@ -230,6 +230,61 @@ def test_calib_errors() -> None:
 def test_calib_accepts_extra_keys_and_alias() -> None:
     text = SEQ00_CALIB.replace("Tr:", "Tr_velo_to_cam:") + "R0_rect: 1 0 0 0 1 0 0 0 1\n"
     assert parse_calib_text(text) == seq00_calib()
+
+
+def test_calib_object_and_raw_layouts_apply_the_rectification() -> None:
+    from perception.io import calib_from_fields, parse_calib_fields
+
+    ref = seq00_calib()
+    a = np.deg2rad(0.75)
+    r0 = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    # Object layout: Tr_velo_to_cam maps to the unrectified cam0; R0_rect rectifies.
+    unrect = r0.T @ ref.Tr
+    fmt = " ".join
+    obj = "\n".join([
+        *(f"P{i}: " + fmt(f"{v:.12e}" for v in ref.P(i).ravel()) for i in range(4)),
+        "R0_rect: " + fmt(f"{v:.12e}" for v in r0.ravel()),
+        "Tr_velo_to_cam: " + fmt(f"{v:.12e}" for v in unrect.ravel()),
+        "Tr_imu_to_velo: " + fmt(["0"] * 12),
+    ])
+    got = parse_calib_text(obj)
+    assert np.allclose(got.Tr, ref.Tr, atol=1e-9)
+    # Raw layout: calib_cam_to_cam (P_rect_0i, R_rect_00) + calib_velo_to_cam (R, T) in one text.
+    raw = "\n".join([
+        "calib_time: 09-Jan-2012 13:57:47",
+        *(f"P_rect_0{i}: " + fmt(f"{v:.12e}" for v in ref.P(i).ravel()) for i in range(4)),
+        "R_rect_00: " + fmt(f"{v:.12e}" for v in r0.ravel()),
+        "R: " + fmt(f"{v:.12e}" for v in unrect[:, :3].ravel()),
+        "T: " + fmt(f"{v:.12e}" for v in unrect[:, 3]),
+    ])
+    assert np.allclose(parse_calib_text(raw).Tr, ref.Tr, atol=1e-9)
+    # Odometry colour calibration without Tr: fields parse, a default fills in on request.
+    no_tr = "\n".join(SEQ00_CALIB.splitlines()[:4])
+    fields = parse_calib_fields(no_tr)
+    assert "Tr" not in fields
+    assert np.array_equal(calib_from_fields(fields, default_tr=ref.Tr).Tr, ref.Tr)
+
+
+@pytest.mark.parametrize(
+    ("change", "needle"),
+    [
+        (lambda d: d.update(Tr=np.zeros((3, 4))), "Tr's 3x3 part is not a rotation"),
+        (lambda d: d.update(P2=d["P3"], P3=d["P2"]), "swapped"),
+        (lambda d: d["P2"].__setitem__((0, 0), 0.0), "P2 needs positive focal"),
+        (lambda d: d.update(P2=np.zeros((3, 4))), "P2 needs positive focal"),
+        (lambda d: d["P3"].__setitem__((0, 3), 1e308), "beyond 1e7"),
+        (lambda d: d["P2"].__setitem__((2, 2), 0.0), "singular"),
+    ],
+)
+def test_validate_calib_names_the_key(change, needle) -> None:
+    from perception.io import validate_calib
+
+    ref = seq00_calib()
+    d = {k: np.array(getattr(ref, k)) for k in ("P0", "P1", "P2", "P3", "Tr")}
+    validate_calib(ref)  # the real KITTI calibration passes
+    change(d)
+    with pytest.raises(ValueError, match=needle):
+        validate_calib(Calib(**d))
 
 
 # -- poses and times -------------------------------------------------------------------------
