@@ -8,12 +8,17 @@ One function per arrow; the service, the CLI and the evaluation call these and n
     lidar_to_points(points, train_labels)        -> SemanticPoints
     fuse_lidar_with_image(points, image_labels, calib) -> train ids (N,) per point
     points_to_bev_map(sem_points, calib, image_size, grid, config) -> Bev
+    points_to_bev_map_with_geometry(..., geometry) -> GeometryBev (Bev + ground, conflicts)
     stereo_to_bev(left, right, calib, ...)       -> Bev   (the three stereo stages in a row)
 
 Conventions: images are (H, W, 3) uint8 RGB, rectified, left = image_2; points are metres in
 the velodyne frame (x forward, y left, z up); labels are SemanticKITTI train ids (0 = none,
 dropped by the BEV stage). No stage knows where its input came from: stereo points and lidar
 points meet in ``SemanticPoints`` and go through the same ``points_to_bev_map``.
+
+``geometry`` (off by default): a ``perception.geometry.GeometryConfig`` makes height above the
+estimated ground decide obstacle / free where points exist, the classes refining it (the rule
+is in ``perception.geometry``); ``points_to_bev_map_with_geometry`` also returns the conflicts.
 
 ``disparity`` choices: ``"sgbm"`` (OpenCV SGBM with the tuned ``SgbmConfig`` defaults), an
 ``SgbmConfig``, a loaded ``PSMNet``, any callable ``(left, right) -> disparity``, or a
@@ -31,7 +36,8 @@ from typing import Literal, TypeAlias
 
 import numpy as np
 
-from perception.bev import Bev, BevConfig, scan_to_bev
+from perception.bev import Bev, BevConfig, camera_fov_mask, hull_mask, points_to_bev, scan_to_bev
+from perception.geometry import GeometryConfig, GeometryResult, apply_geometry, clean_points
 from perception.grid import DEFAULT_GRID, GridSpec
 from perception.io.calib import Calib
 from perception.labels import NUM_TRAIN
@@ -50,6 +56,8 @@ __all__ = [
     "lidar_to_points",
     "fuse_lidar_with_image",
     "points_to_bev_map",
+    "GeometryBev",
+    "points_to_bev_map_with_geometry",
     "stereo_to_bev",
 ]
 
@@ -206,11 +214,61 @@ def points_to_bev_map(
     image_size: tuple[int, int],
     grid: GridSpec = DEFAULT_GRID,
     config: BevConfig = BevConfig(),
+    geometry: GeometryConfig | None = None,
 ) -> Bev:
     """Labelled points -> ``Bev``: keep the points in image_2's view (``image_size`` = (W, H)),
     bin them by the cell rule of ``perception.bev`` (highest labelled point below the ceiling)
-    and mask the unknown cells inside the convex hull (``perception.bev.scan_to_bev``)."""
-    return scan_to_bev(sem_points.xyz, sem_points.train, calib, image_size, grid, config)
+    and mask the unknown cells inside the convex hull (``perception.bev.scan_to_bev``).
+    With ``geometry``, ``points_to_bev_map_with_geometry(...).bev``."""
+    if geometry is None:
+        return scan_to_bev(sem_points.xyz, sem_points.train, calib, image_size, grid, config)
+    return points_to_bev_map_with_geometry(sem_points, calib, image_size, grid, config,
+                                           geometry).bev
+
+
+@dataclass(frozen=True, eq=False)
+class GeometryBev:
+    """``bev``: the map with geometry applied; ``geometry``: ground model, per-cell state and
+    heights, and the class/geometry ``conflicts`` (``perception.geometry.GeometryResult``)."""
+
+    bev: Bev
+    geometry: GeometryResult
+
+    @property
+    def conflicts(self) -> dict[str, int]:
+        c = self.geometry.conflicts
+        return {"obstacle_to_free": c.obstacle_to_free, "free_to_obstacle": c.free_to_obstacle}
+
+
+def points_to_bev_map_with_geometry(
+    sem_points: SemanticPoints,
+    calib: Calib,
+    image_size: tuple[int, int],
+    grid: GridSpec = DEFAULT_GRID,
+    config: BevConfig = BevConfig(),
+    geometry: GeometryConfig = GeometryConfig(),
+) -> GeometryBev:
+    """``points_to_bev_map`` with geometry deciding obstacles (``perception.geometry``).
+
+    The points in image_2's view are cleaned first when ``geometry.clean``; the semantic grid
+    is the usual cell rule; ground and heights use the same labelled points with the same
+    outlier cuts except the height ceiling ``config.z_max`` (the robot height takes its place),
+    so geometry never sees a moving object the classes dropped. The hull mask is computed on
+    the combined classes (the set of observed cells does not change).
+    """
+    xyz, train = sem_points.xyz, sem_points.train
+    fov = camera_fov_mask(xyz, calib, image_size)
+    xyz, train = xyz[fov], train[fov]
+    if geometry.clean:
+        xyz, train = clean_points(xyz, train, geometry)
+    classes = points_to_bev(xyz, train, grid, config)
+    x, y, z = (xyz[:, i].astype(np.float64) for i in range(3))
+    rng2 = x * x + y * y + z * z
+    keep = ((train > 0) & (z >= config.z_min) & (rng2 >= config.min_range**2)
+            & (rng2 <= config.max_range**2))
+    result = apply_geometry(xyz[keep], train[keep], classes, grid, geometry)
+    bev = Bev(classes=result.classes, mask=hull_mask(result.classes), grid=grid)
+    return GeometryBev(bev=bev, geometry=result)
 
 
 def stereo_to_bev(
@@ -223,9 +281,11 @@ def stereo_to_bev(
     grid: GridSpec = DEFAULT_GRID,
     config: BevConfig = BevConfig(),
     max_depth: float = DEFAULT_MAX_DEPTH,
+    geometry: GeometryConfig | None = None,
 ) -> Bev:
-    """``stereo_to_points`` then ``points_to_bev_map`` with the left image's size."""
+    """``stereo_to_points`` then ``points_to_bev_map`` with the left image's size (and
+    ``geometry``, off by default; ``perception.geometry.STEREO_GEOMETRY`` suits stereo)."""
     pts = stereo_to_points(left, right, calib, disparity=disparity, labels=labels,
                            max_depth=max_depth)
     h, w = np.asarray(left).shape[:2]
-    return points_to_bev_map(pts, calib, (w, h), grid, config)
+    return points_to_bev_map(pts, calib, (w, h), grid, config, geometry)
