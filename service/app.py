@@ -191,6 +191,11 @@ class InflightLimit:
             self.active -= 1
 
 
+_NUM = r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?"
+XY_PATTERN = rf"^ *{_NUM} *, *{_NUM} *$"
+"""'x,y': two decimal numbers and a comma (what ``parse_xy`` accepts, in the OpenAPI schema)."""
+
+
 def _require_multipart(request: Request) -> None:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype != "multipart/form-data":
@@ -307,9 +312,22 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
     )
     async def plan_route(
         request: Request,
-        goal: Annotated[str, Form(description="Goal 'x,y' in metres, velodyne frame.")],
+        goal: Annotated[
+            str,
+            Form(
+                pattern=XY_PATTERN,
+                description=(
+                    "Goal 'x,y' in metres, velodyne frame (x forward in [0, 51.2), y left in "
+                    "[-25.6, 25.6) on the default grid)."
+                ),
+            ),
+        ],
         start: Annotated[
-            str | None, Form(description="Start 'x,y' in metres (default: the sensor, 0,0).")
+            str | None,
+            Form(
+                pattern=XY_PATTERN,
+                description="Start 'x,y' in metres (default: the sensor, 0,0).",
+            ),
         ] = None,
         unknown: Annotated[UnknownMode, Form(description="Policy for unseen cells.")] = (
             UnknownMode.INPAINT
