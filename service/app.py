@@ -105,7 +105,13 @@ class Runtime:
                 error=m.inpainter_error,
             ),
             "segmenter": ModelStatus(loaded=m.segmenter is not None, error=m.segmenter_error),
-            "stereo": ModelStatus(loaded=m.stereo is not None, error=m.stereo_error),
+            "stereo": ModelStatus(
+                loaded=m.stereo is not None,
+                name=self.settings.stereo,
+                version=(self.settings.psmnet.name if self.settings.stereo == "psmnet"
+                         and self.settings.psmnet is not None else None),
+                error=m.stereo_error,
+            ),
         }
 
 

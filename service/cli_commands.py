@@ -65,7 +65,26 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="load no segmentation model: images must come with per-pixel labels",
     )
-    serve.add_argument("--device", default="cpu", help="torch device (cpu)")
+    serve.add_argument("--device", default="cpu", help="torch device: cpu or cuda (cpu)")
+    serve.add_argument(
+        "--stereo",
+        choices=("sgbm", "psmnet"),
+        default="sgbm",
+        help="disparity backend: OpenCV SGBM, no weights (default), or PSMNet (--psmnet)",
+    )
+    serve.add_argument(
+        "--psmnet",
+        type=Path,
+        default=None,
+        help="PSMNet checkpoint for --stereo psmnet (the released format); if the file is "
+        "missing the service runs and answers stereo requests with 503 naming it",
+    )
+    serve.add_argument(
+        "--psmnet-align-corners",
+        choices=("true", "false"),
+        default="true",
+        help="true for the 2018 PSMNet releases (default), false for torch >= 1.x trainings",
+    )
     serve.add_argument(
         "--torch-threads",
         type=_positive(int, 0),
@@ -157,6 +176,8 @@ def run_serve(args: argparse.Namespace) -> int:
 
     if args.no_segmenter and args.seg_weights is not None:
         raise CliError("--seg-weights and --no-segmenter contradict each other: give one")
+    if args.psmnet is not None and args.stereo != "psmnet":
+        raise CliError("--psmnet is only used with --stereo psmnet")
     for flag, path in (("--weights", args.weights), ("--seg-weights", args.seg_weights)):
         if path is not None and not path.is_file():
             raise CliError(f"{flag} {path}: no such file")
@@ -173,6 +194,9 @@ def run_serve(args: argparse.Namespace) -> int:
         request_timeout_s=args.request_timeout,
         max_stereo_mpx=args.max_stereo_mpx,
         max_parsing=args.max_parsing,
+        stereo=args.stereo,
+        psmnet=args.psmnet,
+        psmnet_align_corners=args.psmnet_align_corners == "true",
     )
     # The service's own messages (model loading) in uvicorn's style, at uvicorn's level.
     logging.basicConfig(

@@ -61,10 +61,25 @@ def load_segmenter(settings: ServiceSettings) -> tuple[SegmenterLike | None, str
     return default_segmenter(settings.device), None
 
 
-def load_stereo() -> tuple[DisparitySource | None, str | None]:
+def load_stereo(
+    settings: ServiceSettings | None = None,
+) -> tuple[DisparitySource | None, str | None]:
     """How disparity is computed (``perception.pipeline.stereo_disparity``): SGBM with the
-    tuned ``SgbmConfig`` defaults."""
-    return SgbmConfig(), None
+    tuned ``SgbmConfig`` defaults, or PSMNet from ``settings.psmnet`` (``stereo="psmnet"``).
+
+    A PSMNet checkpoint that is not there leaves stereo unavailable (stereo requests get a
+    503 naming the file); one that is there but does not load is an error at start-up."""
+    if settings is None or settings.stereo == "sgbm":
+        return SgbmConfig(), None
+    if settings.psmnet is None:
+        return None, "stereo=psmnet needs a checkpoint (imagine serve --psmnet CKPT)"
+    if not settings.psmnet.is_file():
+        return None, f"PSMNet checkpoint {settings.psmnet} not found"
+    from perception.stereo.psmnet import load_psmnet
+
+    model = load_psmnet(settings.psmnet, maxdisp=settings.psmnet_maxdisp,
+                        align_corners=settings.psmnet_align_corners, device=settings.device)
+    return model, None
 
 
 def load_models(settings: ServiceSettings) -> Models:
@@ -72,7 +87,7 @@ def load_models(settings: ServiceSettings) -> Models:
     models = Models()
     models.inpainter, models.inpainter_error = load_inpainter(settings)
     models.segmenter, models.segmenter_error = load_segmenter(settings)
-    models.stereo, models.stereo_error = load_stereo()
+    models.stereo, models.stereo_error = load_stereo(settings)
     for name in ("inpainter", "segmenter", "stereo"):
         err = getattr(models, f"{name}_error")
         if err:

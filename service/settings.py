@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -41,6 +42,22 @@ class ServiceSettings(BaseModel):
         description="Load a segmentation model at all (False: images need client labels).",
     )
     device: str = Field(default="cpu", description="torch device for the models.")
+    stereo: Literal["sgbm", "psmnet"] = Field(
+        default="sgbm",
+        description="Disparity backend: OpenCV SGBM (no weights) or PSMNet (needs --psmnet).",
+    )
+    psmnet: Path | None = Field(
+        default=None,
+        description=(
+            "PSMNet checkpoint (the released format: {'state_dict': module.-prefixed}) for "
+            "stereo=psmnet; missing file: stereo requests get 503 naming it."
+        ),
+    )
+    psmnet_align_corners: bool = Field(
+        default=True,
+        description="True for the 2018 PSMNet releases, False for torch >= 1.x trainings.",
+    )
+    psmnet_maxdisp: int = Field(default=192, ge=4, le=512, description="PSMNet disparity range.")
     workers: int = Field(default=1, ge=1, le=64, description="Plans computed at the same time.")
     queue: int = Field(
         default=8, ge=0, le=4096, description="Requests that may wait for a worker; more get 503."
