@@ -45,7 +45,7 @@ disagree. Cells that geometry calls ``UNKNOWN`` and cells without a class keep t
 Both counts are returned (``Conflicts``).
 
 **Stereo cleaning** (``clean_points``): open3d voxel down-sampling (one point per voxel at the
-centroid, labelled with the voxel's most common label through the traced original indices),
+centroid, labelled by a vote of the original points open3d traces for the voxel),
 then open3d's statistical outlier removal; labels stay aligned with the points.
 """
 
@@ -105,7 +105,7 @@ class GeometryConfig:
     distance_threshold_m: float = 0.1
     """RANSAC inlier distance to the plane."""
     ransac_iterations: int = 200
-    max_ransac_points: int = 5000
+    max_ransac_points: int = 2000
     """Candidates per RANSAC fit are subsampled to this many (seeded) for speed."""
     patch_size_m: float = 2.0
     """Patch edge for the ground-candidate filter."""
@@ -446,7 +446,8 @@ def clean_points(
     """Stereo cleaning: (N, 3) metres + (N,) train ids -> (M, 3) float32 + (M,) uint8.
 
     open3d voxel down-sampling (``voxel_size_m``; each output point is its voxel's centroid and
-    takes the most common train id of the voxel's points, ties to the lower id), then open3d's
+    takes the most common train id among the up to eight original points open3d traces per
+    voxel, ``cubic_id``; ties to the lower id), then open3d's
     statistical outlier removal (``outlier_neighbors``, ``outlier_std_ratio``). Non-finite points
     are dropped first. Either step is skipped when its parameter is 0.
     """
@@ -460,14 +461,16 @@ def clean_points(
         return pts.astype(np.float32), lab.astype(np.uint8)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     if config.voxel_size_m > 0:
-        pcd, _, traced = pcd.voxel_down_sample_and_trace(
+        pcd, cubic_id, _ = pcd.voxel_down_sample_and_trace(
             config.voxel_size_m, pcd.get_min_bound(), pcd.get_max_bound(), False)
-        members = [np.asarray(v) for v in traced]
-        sizes = np.fromiter((len(m) for m in members), np.int64, len(members))
-        voxel = np.repeat(np.arange(len(members)), sizes)
-        src = np.concatenate(members)
-        votes = np.bincount(voxel * NUM_TRAIN + lab[src], minlength=len(members) * NUM_TRAIN)
-        lab = votes.reshape(len(members), NUM_TRAIN).argmax(1)
+        # cubic_id (M, 8): up to eight original indices per voxel (-1 = none). Voting over
+        # them stays in numpy; the full per-voxel index lists are Python lists (~0.5 s/300k).
+        ids = np.asarray(cubic_id, np.int64)
+        voxel = np.broadcast_to(np.arange(len(ids))[:, None], ids.shape)
+        valid = ids >= 0
+        votes = np.bincount(voxel[valid] * NUM_TRAIN + lab[ids[valid]],
+                            minlength=len(ids) * NUM_TRAIN)
+        lab = votes.reshape(len(ids), NUM_TRAIN).argmax(1)
     if config.outlier_neighbors > 0 and len(pcd.points) > config.outlier_neighbors:
         pcd, kept = pcd.remove_statistical_outlier(config.outlier_neighbors,
                                                    config.outlier_std_ratio)
