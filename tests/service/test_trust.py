@@ -136,3 +136,17 @@ def test_robot_radius_inflates_observed_obstacles() -> None:
     assert fat.path is None
     panel = render_panel(fat)
     assert panel.ndim == 3
+
+
+def test_planning_options_reach_the_planner_over_http(client, lidar_files) -> None:
+    data = {"goal": "30,0", "robot_radius": "0.4", "inflation_radius": "1.0",
+            "corner_cutting": "false", "imagined_cost": "5", "include": "cost"}
+    r = client.post("/plan", files=lidar_files, data=data)
+    assert r.status_code == 200, r.text
+    planner = r.json()["planner"]
+    assert planner["robot_radius_m"] == 0.4 and planner["inflation_radius_m"] == 1.0
+    assert planner["corner_cutting"] is False and planner["imagined_cost"].startswith("1 + 5 *")
+    base = client.post("/plan", files=lidar_files, data={"goal": "30,0"}).json()["planner"]
+    assert planner["lethal_cells"] > base["lethal_cells"]  # the footprint grew the walls
+    bad = client.post("/plan", files=lidar_files, data={"goal": "30,0", "robot_radius": "-1"})
+    assert bad.status_code == 422 and bad.json()["error"]["field"] == "robot_radius"
