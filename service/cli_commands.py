@@ -80,6 +80,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "missing the service runs and answers stereo requests with 503 naming it",
     )
     serve.add_argument(
+        "--geometry",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="ground-model obstacles overruling labels: auto = for segmenter labels (default), "
+        "on, off",
+    )
+    serve.add_argument(
         "--psmnet-align-corners",
         choices=("true", "false"),
         default="true",
@@ -197,6 +204,7 @@ def run_serve(args: argparse.Namespace) -> int:
         stereo=args.stereo,
         psmnet=args.psmnet,
         psmnet_align_corners=args.psmnet_align_corners == "true",
+        geometry=args.geometry,
     )
     # The service's own messages (model loading) in uvicorn's style, at uvicorn's level.
     logging.basicConfig(

@@ -88,6 +88,7 @@ def load_models(settings: ServiceSettings) -> Models:
     models.inpainter, models.inpainter_error = load_inpainter(settings)
     models.segmenter, models.segmenter_error = load_segmenter(settings)
     models.stereo, models.stereo_error = load_stereo(settings)
+    models.geometry = settings.geometry
     for name in ("inpainter", "segmenter", "stereo"):
         err = getattr(models, f"{name}_error")
         if err:

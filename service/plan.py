@@ -33,15 +33,18 @@ from typing import Any
 
 import numpy as np
 
+from perception.geometry import GeometryConfig
 from perception.grid import GridSpec
 from perception.io import Calib
 from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
 from perception.pipeline import (
     DisparitySource,
+    SemanticPoints,
     fuse_lidar_with_image,
     lidar_to_points,
     pixel_labels,
     points_to_bev_map,
+    points_to_bev_map_with_geometry,
     stereo_disparity,
     stereo_to_points,
 )
@@ -149,6 +152,7 @@ class Models:
     segmenter_error: str | None = "not loaded"
     stereo: DisparitySource | None = None
     stereo_error: str | None = "not loaded"
+    geometry: str = "auto"  # "auto" (with segmenter labels), "on" or "off"
 
 
 class DeadlineExceeded(Exception):
@@ -237,40 +241,72 @@ def _segment(models: Models, rgb: np.ndarray, field_name: str, timer: Timer) -> 
         return pixel_labels(rgb, models.segmenter)
 
 
-def build_bev(
-    inp: SensorInput, models: Models, grid: GridSpec, timer: Timer
+def _to_bev(
+    sem: SemanticPoints, calib: Calib, size: tuple[int, int], grid: GridSpec, geometry: bool,
+    timer: Timer, notes: list[str] | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Sensor input -> (train ids (H, W) uint8, inpaint mask (H, W) bool) on ``grid``."""
+    """Labelled points -> (classes, mask); with ``geometry`` the ground model decides
+    obstacle / free where the classes disagree (``perception.geometry``), and the number of
+    such cells goes into ``notes``."""
+    if not geometry:
+        with timer("bev"):
+            bev = points_to_bev_map(sem, calib, size, grid)
+        return bev.classes, bev.mask
+    with timer("bev"):
+        gb = points_to_bev_map_with_geometry(sem, calib, size, grid, geometry=GeometryConfig())
+    c = gb.conflicts
+    if notes is not None and (c["obstacle_to_free"] or c["free_to_obstacle"]):
+        notes.append(
+            f"geometry overruled the labels on {c['obstacle_to_free']} cell(s) labelled as "
+            f"obstacles with only ground-height points (now free) and {c['free_to_obstacle']} "
+            "labelled free with points standing above the ground (now obstacles)"
+        )
+    return gb.bev.classes, gb.bev.mask
+
+
+def build_bev(
+    inp: SensorInput, models: Models, grid: GridSpec, timer: Timer,
+    notes: list[str] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor input -> (train ids (H, W) uint8, inpaint mask (H, W) bool) on ``grid``.
+
+    Geometry (``Models.geometry``: "auto" when labels come from the segmenter, "on", "off")
+    decides obstacle / free where labels and the ground model disagree; measured on synthetic
+    stereo it helps segmenter labels (obstacle accuracy 86.0 -> 89.5 %) and hurts true labels
+    (92.2 -> 89.7 %), hence "auto" (docs/BENCHMARKS.md, *Geometry-first obstacles*)."""
     if isinstance(inp, BevInput):
         return inp.classes, inp.mask
     if isinstance(inp, LidarInput):
         train = inp.point_train
+        segmented = False
         if train is None:
             pixel = inp.pixel_train
             if pixel is None:
                 pixel = _segment(models, inp.left, "left", timer)
+                segmented = True
             with timer("fusion"):
                 train = fuse_lidar_with_image(inp.points, pixel, inp.calib)
-        with timer("bev"):
-            sem = lidar_to_points(inp.points, train)
-            bev = points_to_bev_map(sem, inp.calib, inp.image_size, grid)
-        return bev.classes, bev.mask
+        sem = lidar_to_points(inp.points, train)
+        return _to_bev(sem, inp.calib, inp.image_size, grid,
+                       _use_geometry(models, segmented), timer, notes)
     # Stereo: disparity -> labelled points in the velodyne frame -> BEV.
     if models.stereo is None:
         raise ServiceError(
             503, "left", f"stereo matching is not available in this build ({models.stereo_error})"
         )
-    pixel = inp.pixel_train if inp.pixel_train is not None else _segment(
-        models, inp.left, "left", timer
-    )
+    segmented = inp.pixel_train is None
+    pixel = inp.pixel_train if not segmented else _segment(models, inp.left, "left", timer)
     with timer("stereo"):
         disparity = stereo_disparity(inp.left, inp.right, models.stereo)
-    with timer("bev"):
+    with timer("points"):
         # Unlabelled pixels (sky, ignored classes) give no points.
         sem = stereo_to_points(inp.left, inp.right, inp.calib, disparity=disparity, labels=pixel)
-        h, w = inp.left.shape[:2]
-        bev = points_to_bev_map(sem, inp.calib, (w, h), grid)
-    return bev.classes, bev.mask
+    h, w = inp.left.shape[:2]
+    return _to_bev(sem, inp.calib, (w, h), grid, _use_geometry(models, segmented), timer, notes)
+
+
+def _use_geometry(models: Models, segmented: bool) -> bool:
+    return models.geometry == "on" or (models.geometry == "auto" and segmented)
 
 
 def _cell_of(
@@ -383,8 +419,8 @@ def plan(
             "use unknown=free or unknown=occupied",
         )
 
-    input_classes, input_mask = build_bev(inp, models, grid, timer)
     notes = list(notes or [])
+    input_classes, input_mask = build_bev(inp, models, grid, timer, notes)
     observed_share, more = input_notes(input_classes, input_mask)
     notes += more
     # An endpoint on an observed obstacle fails whatever is imagined: say so before inpainting.

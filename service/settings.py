@@ -58,6 +58,14 @@ class ServiceSettings(BaseModel):
         description="True for the 2018 PSMNet releases, False for torch >= 1.x trainings.",
     )
     psmnet_maxdisp: int = Field(default=192, ge=4, le=512, description="PSMNet disparity range.")
+    geometry: Literal["auto", "on", "off"] = Field(
+        default="auto",
+        description=(
+            "Let the ground model (open3d RANSAC, height above ground) decide obstacle / free "
+            "where labels disagree: auto = when the labels come from the segmenter (it helps "
+            "those, and hurts accurate client labels), on, off."
+        ),
+    )
     workers: int = Field(default=1, ge=1, le=64, description="Plans computed at the same time.")
     queue: int = Field(
         default=8, ge=0, le=4096, description="Requests that may wait for a worker; more get 503."

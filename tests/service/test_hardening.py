@@ -178,10 +178,10 @@ def test_deadline_answers_504_and_frees_the_worker(tiny_weights, lidar_files, mo
                                request_timeout_s=0.5)
     real = plan_module.build_bev
 
-    def slow(inp, models, grid, timer):
+    def slow(inp, models, grid, timer, notes=None):
         if isinstance(inp, BevInput):
             time.sleep(1.0)  # a stage that overruns the deadline
-        return real(inp, models, grid, timer)
+        return real(inp, models, grid, timer, notes)
 
     monkeypatch.setattr(plan_module, "build_bev", slow)
     from tests.service.test_app import _bev_png
