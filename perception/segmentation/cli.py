@@ -68,6 +68,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--jitter", type=float, default=0.2,
                    help="photometric augmentation strength: gain 1 +- J, offset +- 100 J grey "
                    "levels (default 0.2; 0 = off)")
+    p.add_argument("--randomize", action="store_true",
+                   help="domain randomisation of every crop (exposure, white balance, contrast, "
+                   "saturation, blur, noise, JPEG, vignetting), for real cameras")
+    p.add_argument("--init", type=Path, default=None, metavar="W",
+                   help="start from these weights (e.g. weights/segmenter.pt) instead of a "
+                   "random init")
     p.add_argument("--save-every", type=positive_int, default=100,
                    help="checkpoint interval in iterations (default 100)")
     p.add_argument("--resume", action="store_true",
@@ -123,7 +129,7 @@ def run_train_seg(args: argparse.Namespace) -> int:
         optimizer=args.optimizer,
         seed=args.seed, save_every=args.save_every, device=args.device,
         progress=not args.no_progress, scale=args.scale, ignore_none=False, jitter=args.jitter,
-        threads=args.threads,
+        threads=args.threads, randomize=args.randomize, init=args.init,
     )
     atomic_write_json(data_json, {"data": str(args.data), "sequences": sequences,
                                   "n_images": len(pairs), "frames": frames})

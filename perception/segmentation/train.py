@@ -43,11 +43,13 @@ from tqdm import tqdm
 from perception.atomic import atomic_path
 from perception.checkpoint import load_checkpoint
 from perception.labels import NUM_TRAIN, raw_to_train
+from perception.segmentation.augment import randomize
 from perception.segmentation.deeplab import (
     CHECKPOINT_SAFE_GLOBALS,
     IMAGENET_MEAN,
     IMAGENET_STD,
     build_deeplabv3plus,
+    load_deeplabv3plus,
 )
 
 __all__ = ["TrainConfig", "find_pairs", "load_pairs", "read_pair", "train", "main", "LOG_FIELDS"]
@@ -58,7 +60,7 @@ LOG_FIELDS: tuple[str, ...] = ("iter", "loss", "lr", "seconds")
 # Settings a resumed run must share with the run that wrote the checkpoint.
 _RESUME_KEYS: tuple[str, ...] = ("batch_size", "crop", "lr", "weight_decay", "output_stride",
                                  "num_classes", "seed", "scale", "ignore_none", "jitter",
-                                 "optimizer")
+                                 "optimizer", "randomize")
 
 
 @dataclass(frozen=True)
@@ -96,6 +98,12 @@ class TrainConfig:
     """``sgd`` (momentum 0.9, the public recipe) or ``adamw`` (converges faster from scratch in
     a short CPU budget; use lr ~1e-3)."""
     log_every: int = 10
+    randomize: bool = False
+    """Domain randomisation of every crop (``perception.segmentation.augment``): exposure, white
+    balance, contrast, saturation, blur, noise, JPEG, vignetting."""
+    init: Path | None = None
+    """Start from these weights (a segmenter export or a DeepLabv3+ checkpoint) instead of a
+    random init; ignored when resuming."""
 
     def __post_init__(self) -> None:
         if self.iters < 1 or self.batch_size < 1 or self.save_every < 1 or self.log_every < 1:
@@ -174,6 +182,8 @@ def _sample(pairs: list[tuple[np.ndarray, np.ndarray]], rng: np.random.Generator
         rgb, lbl = rgb[r:r + ch, c:c + cw], lbl[r:r + ch, c:c + cw]
         if rng.random() < 0.5:
             rgb, lbl = rgb[:, ::-1], lbl[:, ::-1]
+        if cfg.randomize:
+            rgb = randomize(rgb, rng)
         if cfg.jitter > 0:
             gain = 1.0 + rng.uniform(-cfg.jitter, cfg.jitter)
             offset = rng.uniform(-100 * cfg.jitter, 100 * cfg.jitter)
@@ -224,6 +234,11 @@ def train(cfg: TrainConfig, pairs: Sequence[tuple[Path, Path]] | None = None) ->
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
     model = build_deeplabv3plus("mobilenet", cfg.num_classes, cfg.output_stride).to(device)
+    if cfg.init is not None and not ckpt.is_file():
+        init = load_deeplabv3plus(cfg.init, "mobilenet", num_classes=cfg.num_classes,
+                                  output_stride=cfg.output_stride)
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                               for k, v in init.state_dict().items()})
     opt: torch.optim.Optimizer
     if cfg.optimizer == "adamw":
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

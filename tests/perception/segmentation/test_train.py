@@ -56,3 +56,33 @@ def test_bad_dirs_are_clear_errors(tmp_path, capsys):
         main(["--images", str(tmp_path / "nope"), "--labels", str(tmp_path / "b"),
               "--out", str(tmp_path / "o")])
     assert e.value.code == 2 and "nope" in capsys.readouterr().err
+
+
+def test_init_and_domain_randomisation(tmp_path):
+    img_dir, lbl_dir = _dataset(tmp_path)
+    base = TrainConfig(images=img_dir, labels=lbl_dir, out=tmp_path / "a", iters=1,
+                       batch_size=2, crop=(32, 48), save_every=1, progress=False, lr=0.0)
+    first = train(base)
+    # lr 0: one step from the init leaves the init's weights, so the init was loaded.
+    cfg = TrainConfig(**{**base.__dict__, "out": tmp_path / "b", "init": first,
+                         "randomize": True})
+    second = train(cfg)
+    a = torch.load(first, weights_only=True)["model_state"]
+    b = torch.load(second, weights_only=True)
+    assert b["train_config"]["randomize"] is True
+    w = "classifier.classifier.3.weight"
+    assert torch.allclose(a[w], b["model_state"][w])
+
+
+def test_randomize_is_photometric_and_seeded():
+    from perception.segmentation.augment import DomainRandomization, randomize
+
+    rgb = np.random.default_rng(1).integers(0, 256, (40, 60, 3), dtype=np.uint8)
+    a = randomize(rgb, np.random.default_rng(5), DomainRandomization(p=1.0))
+    b = randomize(rgb, np.random.default_rng(5), DomainRandomization(p=1.0))
+    assert a.shape == rgb.shape and a.dtype == np.uint8 and np.array_equal(a, b)
+    assert np.abs(a.astype(int) - rgb).mean() > 5  # it changed the image
+    same = randomize(rgb, np.random.default_rng(5), DomainRandomization(p=0.0))
+    assert np.array_equal(same, rgb)
+    with pytest.raises(ValueError):
+        DomainRandomization(jpeg_quality=(90, 10))
