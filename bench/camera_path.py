@@ -1,0 +1,66 @@
+"""Per-stage cost of the camera path without client labels (segmenter -> SGBM -> points ->
+BEV, with or without the open3d geometry stage -> inpaint -> plan), on the shipped stereo
+sample (1242 x 375), through ``service.plan.plan`` with the shipped weights.
+
+    .venv/bin/python bench/camera_path.py [--runs 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # bench/service.py would shadow the service package
+
+from perception.grid import DEFAULT_GRID as G  # noqa: E402
+from perception.inpainting.infer import Inpainter  # noqa: E402
+from perception.io import read_calib  # noqa: E402
+from perception.segmentation.segmenter import default_segmenter  # noqa: E402
+from perception.stereo.sgbm import SgbmConfig  # noqa: E402
+from service.plan import Models, PlanQuery, StereoInput, Timer, plan  # noqa: E402
+
+SAMPLES = ROOT / "service" / "samples"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=7)
+    args = ap.parse_args()
+    left = cv2.imread(str(SAMPLES / "left.png"))[:, :, ::-1].copy()
+    right = cv2.imread(str(SAMPLES / "right.png"))[:, :, ::-1].copy()
+    inp = StereoInput(left, right, None, read_calib(SAMPLES / "calib.txt"))
+    inpainter = Inpainter.default(threads=1)
+    seg = default_segmenter()
+    print(f"stereo sample {left.shape[1]}x{left.shape[0]}, no client labels, goal 25,0, "
+          f"median of {args.runs} runs after one warm-up")
+    print("| geometry | total ms | " + " | ".join(
+        ("segmentation", "stereo", "points", "bev", "inpaint", "plan")) + " |")
+    print("|---|---:|" + "---:|" * 6)
+    for mode in ("off", "on"):
+        models = Models(inpainter=inpainter, inpainter_error=None, segmenter=seg,
+                        segmenter_error=None, stereo=SgbmConfig(), stereo_error=None,
+                        geometry=mode)
+        totals: list[float] = []
+        stages: dict[str, list[float]] = {}
+        for i in range(args.runs + 1):
+            timer = Timer()
+            t0 = time.perf_counter()
+            plan(inp, PlanQuery(goal=(25.0, 0.0)), models, G, timer)
+            if i == 0:
+                continue
+            totals.append(1e3 * (time.perf_counter() - t0))
+            for k, v in timer.ms.items():
+                stages.setdefault(k, []).append(v)
+        cells = [f"{statistics.median(stages.get(k, [0.0])):.0f}"
+                 for k in ("segmentation", "stereo", "points", "bev", "inpaint", "plan")]
+        print(f"| {mode} | {statistics.median(totals):.0f} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
