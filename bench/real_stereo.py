@@ -45,7 +45,7 @@ from perception.pipeline import (
     stereo_disparity,
     stereo_to_points,
 )
-from perception.segmentation.segmenter import default_segmenter
+from perception.segmentation.segmenter import Segmenter, default_segmenter
 from perception.stereo.sgbm import SgbmConfig
 from perception.synth.stereo import kitti_calib
 from service.errors import ServiceError
@@ -69,6 +69,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frame", required=True, type=Path, help="KITTI 2015 training folder")
     ap.add_argument("--name", default="000046_10")
+    ap.add_argument("--seg-weights", type=Path, default=None,
+                    help="segmenter to use (default weights/segmenter.pt)")
     args = ap.parse_args()
     left = cv2.imread(str(args.frame / "image_2" / f"{args.name}.png"))[:, :, ::-1].copy()
     right = cv2.imread(str(args.frame / "image_3" / f"{args.name}.png"))[:, :, ::-1].copy()
@@ -76,7 +78,7 @@ def main() -> None:
     gt_disp = np.where(gt > 0, gt.astype(np.float32) / 256.0, 0.0).astype(np.float32)
     calib = kitti2015_calib()
     h, w = left.shape[:2]
-    seg = default_segmenter()
+    seg = default_segmenter() if args.seg_weights is None else Segmenter.load(args.seg_weights)
     labels = seg(left)
     share = np.bincount(labels.ravel(), minlength=len(TRAIN_NAMES)) / labels.size
     top = np.argsort(share)[::-1][:6]
