@@ -76,6 +76,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="Per-pixel labels of the stereo study: the default segmenter "
                    "(weights/segmenter.pt or --seg-weights; default) or the data set's "
                    "semantic_2 ground truth (oracle, an upper bound).")
+    p.add_argument("--stereo-geometry", choices=("auto", "on", "off"), default="auto",
+                   help="Let the open3d ground model decide obstacle / free where the stereo "
+                   "labels disagree: auto = with segmenter labels (default), on, off.")
     p.add_argument("--seg-weights", metavar="FILE",
                    help="Segmenter weights for the stereo study (default weights/segmenter.pt).")
     p.add_argument("--quick", action="store_true",
@@ -145,6 +148,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
         docs=None if args.no_docs else Path(args.docs),
         sk_root=Path(args.sk_root) if args.sk_root else None,
         stereo_labels=args.stereo_labels,
+        stereo_geometry=args.stereo_geometry,
         seg_weights=Path(args.seg_weights) if args.seg_weights else None,
         jobs=args.jobs,
         seed=args.seed,

@@ -114,6 +114,7 @@ class ReproConfig:
     boot: int = 2000  # bootstrap resamples
     stereo: bool = True
     stereo_labels: str = "segmenter"  # "segmenter" or "oracle" (the semantic_2 ground truth)
+    stereo_geometry: str = "auto"  # ground model decides obstacles: auto (segmenter labels)/on/off
     seg_weights: Path | None = None  # None: weights/segmenter.pt
     quick: bool = False
     progress: bool = True
@@ -137,6 +138,9 @@ class ReproConfig:
         if self.planning_truth not in ("world", "voxel"):
             raise ValueError(
                 f"planning truth must be 'world' or 'voxel', got {self.planning_truth!r}")
+        if self.stereo_geometry not in ("auto", "on", "off"):
+            raise ValueError(f"stereo geometry must be auto, on or off, got "
+                             f"{self.stereo_geometry!r}")
         if self.stereo_labels not in ("segmenter", "oracle"):
             raise ValueError(
                 f"stereo labels must be 'segmenter' or 'oracle', got {self.stereo_labels!r}")
@@ -454,9 +458,11 @@ def _stereo_study(
     (same scenes, same buckets), as far as they have a stereo pair."""
     if not cfg.stereo:
         return {"available": False, "reason": "skipped (--quick or --no-stereo)"}, None, None, {}
+    geometry = cfg.stereo_geometry == "on" or (
+        cfg.stereo_geometry == "auto" and cfg.stereo_labels == "segmenter")
     src = None if cfg.sk_root is None else StereoSource(
         Path(cfg.sk_root), cfg.stereo_labels,  # type: ignore[arg-type]
-        None if cfg.seg_weights is None else Path(cfg.seg_weights))
+        None if cfg.seg_weights is None else Path(cfg.seg_weights), geometry)
     reason = stereo_unavailable(src)
     if reason is not None or src is None:
         return {"available": False, "reason": reason}, None, None, {}
@@ -475,7 +481,9 @@ def _stereo_study(
         "available": True,
         "reason": "SGBM disparity, labels from the "
         + ("default segmenter" if cfg.stereo_labels == "segmenter"
-           else "ground-truth semantic_2 images (oracle)"),
+           else "ground-truth semantic_2 images (oracle)")
+        + (", obstacles decided by the ground model where they disagree (geometry)"
+           if geometry else ""),
         "labels": cfg.stereo_labels,
         "pairs": len(frames),
         "skipped": skipped,

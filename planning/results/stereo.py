@@ -40,6 +40,7 @@ class StereoSource:
     sk_root: Path  # SemanticKITTI root: sequences/XX/{image_2,image_3,calib.txt[,semantic_2]}
     labels: LabelMode = "segmenter"
     seg_weights: Path | None = None  # None: the shipped default segmenter
+    geometry: bool = False  # the open3d ground model decides obstacle / free (perception.geometry)
 
 
 def _seg_path(src: StereoSource) -> Path:
@@ -75,6 +76,7 @@ def build_stereo_pairs(
 ) -> tuple[list[Frame], list[str]]:
     """Stereo pair files for ``frames`` (lidar pairs) under ``out_dir`` -> (stereo frames, with
     their own difficulty, in the order given; frames skipped for want of images, as lines)."""
+    from perception.geometry import GeometryConfig
     from perception.io import Sequence, read_image
     from perception.pipeline import stereo_to_bev
 
@@ -90,6 +92,8 @@ def build_stereo_pairs(
         source_key = "oracle:semantic_2"
     else:
         raise ValueError(f"stereo labels must be 'segmenter' or 'oracle', got {src.labels!r}")
+    if src.geometry:
+        source_key += "+geometry"
     out: list[Frame] = []
     skipped: list[str] = []
     sequences: dict[str, Sequence] = {}
@@ -131,7 +135,8 @@ def build_stereo_pairs(
         bev_cfg = BevConfig(**meta["bev_config"]) if "bev_config" in meta else BevConfig()
         kwargs = {"grid": grid} if grid is not None else {}
         bev = stereo_to_bev(left, right, seq.calib, disparity="sgbm", labels=labels,
-                            config=bev_cfg, **kwargs)
+                            config=bev_cfg, geometry=GeometryConfig() if src.geometry else None,
+                            **kwargs)
         with np.load(f.path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k in ("target", "target_world")}
         if bev.classes.shape != arrays["target"].shape:
