@@ -1,7 +1,7 @@
 """Benchmark geometry-first obstacles (perception/geometry.py) per frame; prints Markdown.
 
     .venv/bin/python bench/geometry.py [--lidar-points 120000] [--stereo-points 300000]
-        [--repeats 10] [--seed 0] [--data /work/data/synth2 --sequence 10 --frame 0]
+        [--repeats 10] [--seed 0] [--data data/synth2 --sequence 10 --frame 0]
 
 Clouds are generated here: a lidar-like 360-degree sweep (HDL-64E elevations, 1.73 m mount,
 ground on a 3 % grade with a 15 cm kerb, boxes for cars and walls, 5 % unlabelled) and a

@@ -1,6 +1,6 @@
 """Does geometry help the stereo BEV? Obstacle accuracy on a map's own cells vs the voxel truth.
 
-    .venv/bin/python bench/geometry_stereo.py --data /work/data/synth2 --sequence 10 \\
+    .venv/bin/python bench/geometry_stereo.py --data data/synth2 --sequence 10 \\
         [--frames 12] [--segmenter]
 
 For evenly spaced stereo frames of one synthetic sequence, the stereo map (SGBM disparity and

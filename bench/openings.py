@@ -12,7 +12,7 @@ it compares the walls the planner sees under
 and prints the share of openings (and of their cells) that are closed. Needs pairs with
 ``target_world`` and the inpainting weights (their calibration file is applied when present).
 
-    .venv/bin/python bench/openings.py --data /work/data/pairs2 --sequences 10
+    .venv/bin/python bench/openings.py --data data/pairs2 --sequences 10
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ map grid, and time (a) ``obstacle_grid`` + ``astar`` on the argmax map and (b) `
 + ``trust_costs`` + ``astar(cell_cost=...)``, and (c) the same with a 0.4 m footprint
 (``inflate``). Prints median / p95 milliseconds and the mean node expansions.
 
-    .venv/bin/python bench/trust_planning.py --data /work/data/pairs2 --sequences 10
+    .venv/bin/python bench/trust_planning.py --data data/pairs2 --sequences 10
 """
 
 from __future__ import annotations

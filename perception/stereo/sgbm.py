@@ -26,7 +26,7 @@ f * B ~ 383 px m), tuned by a grid search on synthetic pairs (below):
   of a KITTI image at 128); padding both images with black columns on the left restores them
   for the disparities that stay inside the image (d <= x), at ~10 % more time.
 
-The grid search (``python -m perception.stereo.tune --data /work/data/synth --sequences 00-02
+The grid search (``python -m perception.stereo.tune --data data/synth --sequences 00-02
 --frames-per-sequence 2``, 6 pairs of training sequences 00-02, LR check on, docs/RESULTS.md
 ``## Stereo``): num_disparities {96, 128} x block_size {3, 5, 7, 9} x (P1, P2 scale) {(4, 32),
 (8, 32), (8, 96)} x uniqueness_ratio {5, 10, 15} = 72 settings, ranked by D1-all dense
