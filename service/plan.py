@@ -57,6 +57,7 @@ from planning.belief import (
     TrustConfig,
     cell_sources,
     inflate,
+    observed_obstacles,
     trust_costs,
 )
 from service.errors import ServiceError
@@ -323,6 +324,11 @@ def _cell_of(
     return int(r), int(c)
 
 
+def _where(xy: tuple[float, float], cell: tuple[int, int], grid: GridSpec) -> str:
+    """How messages name a point: metres and its ROS (row, col) cell."""
+    return f"({xy[0]:g}, {xy[1]:g}) m, cell {grid.ros_cell(cell)} [row, col]"
+
+
 def _endpoint(
     name: str,
     cell: tuple[int, int],
@@ -339,7 +345,7 @@ def _endpoint(
     would wall off (clearing it in ``lethal``), with a note. Cells are named in ROS order."""
     src = int(source[cell])
     cls = int(classes[cell])
-    where = f"({xy[0]:g}, {xy[1]:g}) m, cell {grid.ros_cell(cell)} [row, col]"
+    where = _where(xy, cell, grid)
     imagined = src in (CellSource.IMAGINED_FREE, CellSource.IMAGINED_OBSTACLE)
     if imagined and OBSTACLE_TRAIN[cls]:
         p = float(prob[cell])
@@ -419,35 +425,38 @@ def plan(
             "use unknown=free or unknown=occupied",
         )
 
+    inpaint = query.unknown is UnknownMode.INPAINT
+    if inpaint and query.trust.lethal_p is not None and getattr(
+        models.inpainter, "calibration", None
+    ) is None:
+        raise ServiceError(
+            422,
+            "lethal_confidence",
+            "the loaded inpainting model has no calibrated probabilities (run 'imagine "
+            "calibrate'), so a confidence threshold would mean nothing; leave it out",
+        )
+
     notes = list(notes or [])
     input_classes, input_mask = build_bev(inp, models, grid, timer, notes)
     observed_share, more = input_notes(input_classes, input_mask)
     notes += more
     # An endpoint on an observed obstacle fails whatever is imagined: say so before inpainting.
-    seen = cell_sources(input_classes, input_classes)
-    early = seen == CellSource.OBSERVED_OBSTACLE
-    if query.start is None:
-        early[start_cell] = False
+    seen_obstacle = observed_obstacles(input_classes)
     for name, cell, xy in (("start", start_cell, start_xy), ("goal", goal_cell, query.goal)):
-        if early[cell]:
-            _endpoint(name, cell, xy, grid, early, seen, input_classes,
-                      np.zeros(grid.shape, np.float32), query.unknown, [])
+        if seen_obstacle[cell] and not (name == "start" and query.start is None):
+            raise ServiceError(
+                422, name, f"{_where(xy, cell, grid)} lies in an observed obstacle "
+                f"({TRAIN_NAMES[int(input_classes[cell])]})"
+            )
     model_info: tuple[str, str] | None = None
     trust: TrustConfig | None = None
-    if query.unknown is UnknownMode.INPAINT:
+    if inpaint:
         with timer("inpaint"):
             result = models.inpainter(input_classes, input_mask)
         classes = np.asarray(result.classes, dtype=np.uint8)
         prob = np.asarray(result.obstacle_prob, dtype=np.float32)
         model_info = (str(models.inpainter.name), str(models.inpainter.version))
         trust = query.trust
-        if trust.lethal_p is not None and getattr(models.inpainter, "calibration", None) is None:
-            raise ServiceError(
-                422,
-                "lethal_confidence",
-                "the loaded inpainting model has no calibrated probabilities (run 'imagine "
-                "calibrate'), so a confidence threshold would mean nothing; leave it out",
-            )
     else:
         classes = input_classes
         prob = OBSTACLE_TRAIN[classes].astype(np.float32)
