@@ -3,44 +3,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planning.probabilistic import (
-    ProbConfig,
-    choose_lambda,
-    cost_map,
-    lambda_score,
-    pool_cost,
-    simulate_lambdas,
-)
+from planning.belief import CellSource, TrustConfig, trust_costs
+from planning.probabilistic import choose_lambda, lambda_score, pool_cost
 from planning.simulate import Outcome, SimConfig, TrialResult, simulate
-from planning.trials import StartMode, Trial, TrialSet
-
-
-def test_cost_map_blocks_sure_cells_and_costs_the_rest() -> None:
-    p = np.array([[0.0, 0.5, 0.95], [1.0, np.nan, 0.92]], np.float32)
-    blocked, cost = cost_map(p, ProbConfig(lam=4.0, p_block=0.9))
-    assert blocked.tolist() == [[False, False, True], [True, False, True]]
-    assert cost[0, 0] == 1.0  # observed free
-    assert cost[0, 1] == pytest.approx(3.0)  # 1 + 4 * 0.5
-    assert cost[1, 1] == 1.0  # outside the hull: unknown = free
-    assert np.all(cost[blocked] == 1.0) and cost.min() >= 1.0
-    # p_block = 1 blocks only certain obstacles (the observed ones).
-    blocked1, cost1 = cost_map(p, ProbConfig(lam=1.0, p_block=1.0))
-    assert blocked1.tolist() == [[False, False, False], [True, False, False]]
-    assert cost1[0, 2] == pytest.approx(1.95)
-
-
-@pytest.mark.parametrize("bad", [{"lam": -1.0}, {"lam": float("inf")}, {"p_block": 0.0},
-                                 {"p_block": 1.5}])
-def test_config_rejects_bad_values(bad: dict) -> None:
-    with pytest.raises(ValueError):
-        ProbConfig(**bad)
-
-
-def test_cost_map_rejects_probabilities_outside_0_1() -> None:
-    with pytest.raises(ValueError, match="obstacle probability"):
-        cost_map(np.full((2, 2), 1.5), ProbConfig())
-    with pytest.raises(ValueError, match="2-D"):
-        cost_map(np.zeros(4), ProbConfig())
 
 
 def test_pool_cost_keeps_obstacles_and_the_worst_cost() -> None:
@@ -55,8 +20,8 @@ def test_pool_cost_keeps_obstacles_and_the_worst_cost() -> None:
 
 
 def _band_scene() -> tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[int, int]]:
-    """A free 21 x 21 world with a likely-obstacle band across the straight line start-goal;
-    the band has a free way round at the top."""
+    """A free 21 x 21 world, every cell imagined, with a likely-obstacle band across the
+    straight line start-goal; the band has a free way round at the top."""
     gt = np.zeros((21, 21), bool)
     prob = np.zeros((21, 21), np.float32)
     prob[4:, 10] = 0.8
@@ -65,7 +30,9 @@ def _band_scene() -> tuple[np.ndarray, np.ndarray, tuple[int, int], tuple[int, i
 
 def test_simulate_with_costs_detours_unless_the_sensor_sees_the_truth() -> None:
     gt, prob, start, goal = _band_scene()
-    blocked, cost = cost_map(prob, ProbConfig(lam=50.0, p_block=0.9))
+    source = np.full(gt.shape, CellSource.IMAGINED_FREE, np.uint8)
+    blocked, cost = trust_costs(source, prob, TrustConfig(lam=50.0))
+    assert not blocked.any()  # an imagined band is a cost, never a wall
     cost_before = cost.copy()
     blind = SimConfig(sensor_range=1.5)  # sees only its neighbours
     r_blind = simulate(blocked, gt, start, goal, blind, cell_cost=cost)
@@ -79,14 +46,6 @@ def test_simulate_with_costs_detours_unless_the_sensor_sees_the_truth() -> None:
     assert r_seeing.moves == 16
     with pytest.raises(ValueError, match="cell_cost shape"):
         simulate(blocked, gt, start, goal, blind, cell_cost=np.ones((3, 3)))
-
-
-def test_simulate_lambdas_grows_the_detour_with_lambda() -> None:
-    gt, prob, start, goal = _band_scene()
-    trials = TrialSet(StartMode.RANDOM, 0, gt.shape, (Trial(start, goal),))
-    out = simulate_lambdas(prob, gt, [trials], [0.0, 50.0], 0.9, SimConfig(sensor_range=1.5))
-    assert list(out) == [0.0, 50.0]
-    assert out[0.0][0].moves == 16 and out[50.0][0].moves > 16
 
 
 def _r(outcome: Outcome, moves: int) -> TrialResult:
@@ -108,3 +67,5 @@ def test_lambda_score_is_paired_and_choice_prefers_small_lambda_on_ties() -> Non
         choose_lambda([{1.0: None}])
     with pytest.raises(ValueError, match="same trials"):
         lambda_score({1.0: [_r(ok, 1)], 2.0: []})
+    # Labels "kind:lambda" order by lambda within a kind, so ties go to the smaller lambda.
+    assert choose_lambda([{"hinge:16": 5.0, "hinge:2": 5.0}])[0] == "hinge:2"
