@@ -39,6 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--segmenter", type=Path, default=None,
                    help="DeepLabv3+ checkpoint (20-class or Cityscapes) instead of the shipped "
                    "weights/segmenter.pt")
+    p.add_argument("--geometry", action="store_true",
+                   help="also score the SGBM maps with the open3d ground model deciding "
+                   "obstacle / free where the labels disagree (perception.geometry)")
     p.add_argument("--max-frames", type=positive_int, default=None,
                    help="at most this many frames per sequence, evenly spaced (default: all)")
     p.add_argument("--out", type=Path, default=None,
@@ -72,8 +75,11 @@ def run_eval_stereo(args: argparse.Namespace) -> int:
            else Segmenter.default(args.device))
     psm = (load_psmnet(args.psmnet, align_corners=args.psmnet_align_corners == "true",
                        device=args.device) if args.psmnet else None)
+    from perception.geometry import GeometryConfig
+
     ev = evaluate_stereo(args.data, sequences, seg, sgbm=SgbmConfig(), psmnet=psm,
-                         max_frames=args.max_frames, progress=not args.no_progress)
+                         max_frames=args.max_frames, progress=not args.no_progress,
+                         geometry=GeometryConfig() if args.geometry else None)
     result = ev.to_dict()
     result["sequences"] = sequences
     result["segmenter"] = repr(seg)

@@ -31,6 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from perception.bev import BevConfig, voxels_to_bev
+from perception.geometry import GeometryConfig
 from perception.grid import DEFAULT_GRID, GridSpec
 from perception.inpainting.metrics import confusion, mean_iou, obstacle_scores
 from perception.io import Sequence as KittiSequence
@@ -55,6 +56,8 @@ MAP_NAMES: dict[str, str] = {
     "stereo_sgbm_seg": "stereo: SGBM + segmenter",
     "stereo_psmnet_seg": "stereo: PSMNet + segmenter",
     "stereo_sgbm_truelabels": "stereo: SGBM + true pixel labels",
+    "stereo_sgbm_seg_geometry": "stereo: SGBM + segmenter, geometry decides obstacles",
+    "stereo_sgbm_truelabels_geometry": "stereo: SGBM + true labels, geometry decides obstacles",
     "stereo_truedisp_truelabels": "stereo: true disparity + true pixel labels",
     "lidar": "lidar: scan + true point labels",
 }
@@ -155,9 +158,11 @@ def evaluate_stereo(
     grid: GridSpec = DEFAULT_GRID,
     config: BevConfig = BevConfig(),
     progress: bool = True,
+    geometry: GeometryConfig | None = None,
 ) -> StereoEvaluation:
     """Score disparity, segmentation and BEV maps on the sequences' stereo frames (module
-    docstring)."""
+    docstring). With ``geometry``, the SGBM maps are also built with the ground model deciding
+    obstacle / free (``perception.geometry``), as ``*_geometry`` maps."""
     frames = stereo_frames(root, sequences, max_frames)
     ev = StereoEvaluation()
     sgbm = sgbm or SgbmConfig()
@@ -199,6 +204,10 @@ def evaluate_stereo(
                                               raw_to_train(seq.labels(fr.frame)))
         bevs = {k: points_to_bev_map(p, calib, (w, h), grid, config).classes
                 for k, p in points.items()}
+        if geometry is not None:
+            for k in ("stereo_sgbm_seg", "stereo_sgbm_truelabels"):
+                bevs[f"{k}_geometry"] = points_to_bev_map(
+                    points[k], calib, (w, h), grid, config, geometry).classes
         truths: dict[str, np.ndarray] = {}
         if seq.voxel_path(fr.frame, "label").is_file():
             inv_path = seq.voxel_path(fr.frame, "invalid")

@@ -111,3 +111,18 @@ def test_frames_need_every_stereo_file(data, tmp_path):
     (empty / "image_2").mkdir(parents=True)
     with pytest.raises(ValueError, match="no frame"):
         stereo_frames(tmp_path, ["10"])
+
+
+def test_geometry_maps_are_scored_beside_the_label_maps(data):
+    from perception.geometry import GeometryConfig
+
+    root, true_px = data
+    ev = evaluate_stereo(root, ["10"], lambda rgb: true_px, sgbm=SgbmConfig(num_disparities=48),
+                         progress=False, geometry=GeometryConfig())
+    bev = ev.to_dict()["bev"]
+    assert {"stereo_sgbm_seg_geometry", "stereo_sgbm_truelabels_geometry"} <= set(bev)
+    geo, plain = bev["stereo_sgbm_truelabels_geometry"], bev["stereo_sgbm_truelabels"]
+    # Geometry changes classes, never which cells are observed.
+    assert geo["cells_per_frame"] == plain["cells_per_frame"]
+    assert "geometry decides" in geo["label"]
+    assert geo["miou_own_world"] > 0.5
