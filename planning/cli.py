@@ -30,13 +30,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from perception.atomic import atomic_write_json, atomic_write_text
 from perception.labels import OBSTACLE_TRAIN
 from perception.render import render_bev, write_png
-from planning.belief import CellSource, TrustConfig, cell_sources, disk, trust_costs
-from planning.evaluate import markdown_table, run_study, safe_name, summarize, write_paths_png
 from planning.grid import (
     UnknownPolicy,
     downsample_occupied,
@@ -44,8 +41,6 @@ from planning.grid import (
     obstacle_grid,
     scale_to_factor,
 )
-from planning.probabilistic import pool_cost
-from planning.simulate import SimConfig
 from planning.trials import (
     StartMode,
     TrialSet,
@@ -274,6 +269,21 @@ def _trial_sets(
 
 
 def run_eval_planning(args: argparse.Namespace) -> int:
+    # Imported here, not at the top: they pull numba and scipy, and ``imagine --help`` builds
+    # this command's parser (``register``) without running it.
+    from scipy import ndimage
+
+    from planning.belief import CellSource, TrustConfig, cell_sources, disk, trust_costs
+    from planning.evaluate import (
+        markdown_table,
+        run_study,
+        safe_name,
+        summarize,
+        write_paths_png,
+    )
+    from planning.probabilistic import pool_cost
+    from planning.simulate import SimConfig
+
     t0 = time.perf_counter()
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")

@@ -9,9 +9,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from perception.inpainting.infer import DEFAULT_WEIGHTS
 from planning.probabilistic import DEFAULT_LAMBDAS
-from planning.simulate import SimConfig
 
 __all__ = ["register", "run_reproduce"]
 
@@ -61,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR",
                    help="Output folder: results.json, reproduction.md, img/, and the caches "
                    "that make a rerun skip finished work.")
-    p.add_argument("--weights", default=str(DEFAULT_WEIGHTS), metavar="W",
+    p.add_argument("--weights", default=None, metavar="W",
                    help="Inpainting weights (default weights/inpaint.pt).")
     p.add_argument("--docs", default="docs/RESULTS.md", metavar="FILE",
                    help="Markdown file whose '## Reproduction' section is replaced in place "
@@ -137,14 +135,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_reproduce(args: argparse.Namespace) -> int:
+    # Imported here: torch and numba come with them, and ``imagine --help`` only registers.
+    from perception.inpainting.infer import DEFAULT_WEIGHTS
     from planning.results.run import ReproConfig, reproduce, with_quick
+    from planning.simulate import SimConfig
 
     explicit = {k for k in _QUICK_FIELDS if getattr(args, k) is not None}
     given = {k: getattr(args, k) for k in explicit}
     cfg = ReproConfig(
         data=Path(args.data),
         out=Path(args.out),
-        weights=Path(args.weights),
+        weights=Path(args.weights) if args.weights else DEFAULT_WEIGHTS,
         docs=None if args.no_docs else Path(args.docs),
         sk_root=Path(args.sk_root) if args.sk_root else None,
         stereo_labels=args.stereo_labels,

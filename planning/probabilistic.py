@@ -9,12 +9,14 @@ The cost model itself (which cells are lethal, what an imagined cell costs) is
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from planning.grid import downsample_occupied
-from planning.simulate import Outcome, TrialResult
+
+if TYPE_CHECKING:  # planning.simulate pulls numba; ``imagine --help`` reads DEFAULT_LAMBDAS
+    from planning.simulate import TrialResult
 
 __all__ = [
     "DEFAULT_LAMBDAS",
@@ -57,6 +59,8 @@ def pool_cost(blocked: np.ndarray, cost: np.ndarray, factor: int) -> tuple[np.nd
 def lambda_score(results: Mapping[Any, Sequence[TrialResult]]) -> dict[Any, float | None]:
     """One scene's score per ``lam``: mean moves over the trials that reached the goal under
     every ``lam`` (paired, so all candidates are scored on the same trials); None if none did."""
+    from planning.simulate import Outcome
+
     lams = list(results)
     n = {len(results[lam]) for lam in lams}
     if len(n) != 1:

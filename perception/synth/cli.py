@@ -6,11 +6,17 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from perception.synth.writer import PRESET_NAMES, SynthConfig, generate, parse_sequences
-
 __all__ = ["register", "run_synth"]
 
-_DEFAULT = SynthConfig()
+# The writer's defaults, spelled out here because ``perception.synth.writer`` pulls open3d and
+# numba and ``imagine --help`` builds this parser without generating anything. A test
+# (tests/perception/synth/test_writer.py) checks they equal SynthConfig()'s and PRESET_NAMES.
+PRESET_NAMES: tuple[str, ...] = ("suburb", "downtown", "residential")
+DEFAULT_FRAMES_PER_SEQUENCE = 480
+DEFAULT_PRESET = "mixed"
+DEFAULT_SEED = 0
+DEFAULT_STEREO = True
+DEFAULT_AZIMUTH_STEPS = 2048
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,27 +38,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="sequence numbers, e.g. 00-10 (default) or 0,3,5-7; 00-09 train, 10 is the test sequence",
     )  # fmt: skip
     p.add_argument(
-        "--frames-per-sequence", type=int, default=_DEFAULT.frames_per_sequence,
-        help=f"frames (10 Hz scans) per sequence; a voxel frame every 5th (default {_DEFAULT.frames_per_sequence})",
+        "--frames-per-sequence", type=int, default=DEFAULT_FRAMES_PER_SEQUENCE,
+        help=f"frames (10 Hz scans) per sequence; a voxel frame every 5th (default {DEFAULT_FRAMES_PER_SEQUENCE})",
     )  # fmt: skip
     p.add_argument(
-        "--preset", default=_DEFAULT.preset, choices=[*PRESET_NAMES, "mixed"],
+        "--preset", default=DEFAULT_PRESET, choices=[*PRESET_NAMES, "mixed"],
         help="world style; mixed (default) cycles downtown, suburb, residential over the "
         "sequences and makes 10 a suburb",
     )  # fmt: skip
     p.add_argument(
         "--seed",
         type=int,
-        default=_DEFAULT.seed,
+        default=DEFAULT_SEED,
         help="random seed (default 0); same seed, same data",
     )
     p.add_argument(
-        "--stereo", action=argparse.BooleanOptionalAction, default=_DEFAULT.stereo,
+        "--stereo", action=argparse.BooleanOptionalAction, default=DEFAULT_STEREO,
         help="render the stereo pair, disparity and semantic image on voxel frames (default on)",
     )  # fmt: skip
     p.add_argument(
-        "--azimuth-steps", type=int, default=_DEFAULT.lidar.azimuth_steps,
-        help=f"lidar firings per laser per turn (default {_DEFAULT.lidar.azimuth_steps}; the HDL-64E has ~2048)",
+        "--azimuth-steps", type=int, default=DEFAULT_AZIMUTH_STEPS,
+        help=f"lidar firings per laser per turn (default {DEFAULT_AZIMUTH_STEPS}; the HDL-64E has ~2048)",
     )  # fmt: skip
     p.add_argument(
         "--jobs",
@@ -65,6 +71,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> int:
+    from perception.synth.writer import SynthConfig, generate, parse_sequences
+
     seqs = parse_sequences(args.sequences)
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
@@ -77,7 +85,7 @@ def run_synth(args: argparse.Namespace) -> int:
         preset=args.preset,
         seed=args.seed,
         stereo=args.stereo,
-        lidar=dataclasses.replace(_DEFAULT.lidar, azimuth_steps=args.azimuth_steps),
+        lidar=dataclasses.replace(SynthConfig().lidar, azimuth_steps=args.azimuth_steps),
     )
     reports = generate(args.out, cfg, seqs, jobs=args.jobs, show_progress=not args.quiet)
     for r in reports:

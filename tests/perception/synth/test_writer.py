@@ -217,3 +217,18 @@ def test_cli_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert "frames_per_sequence" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["synth", "--out", str(tmp_path), "--preset", "moon"])
+
+
+def test_cli_defaults_match_the_writer() -> None:
+    """The synth CLI spells out the writer's defaults (to keep ``imagine --help`` free of
+    open3d and numba); they must not drift from SynthConfig."""
+    from perception.synth import cli as synth_cli
+    from perception.synth.writer import PRESET_NAMES
+
+    cfg = SynthConfig()
+    assert synth_cli.PRESET_NAMES == PRESET_NAMES
+    assert cfg.frames_per_sequence == synth_cli.DEFAULT_FRAMES_PER_SEQUENCE
+    assert cfg.preset == synth_cli.DEFAULT_PRESET
+    assert cfg.seed == synth_cli.DEFAULT_SEED
+    assert cfg.stereo == synth_cli.DEFAULT_STEREO
+    assert cfg.lidar.azimuth_steps == synth_cli.DEFAULT_AZIMUTH_STEPS
