@@ -1,7 +1,13 @@
-# planning-by-imagining: the HTTP service, CPU only.
+# planning-by-imagining: the HTTP service, CPU torch by default.
 #
 #   docker build -f docker/Dockerfile -t imagine:cpu .
 #   docker run --rm -p 8000:8000 imagine:cpu
+#
+# GPU image (PyPI's torch==2.13.0 is the CUDA build, its CUDA libraries come as wheels; run with
+# the NVIDIA container toolkit and tell the service to use it):
+#
+#   docker build -f docker/Dockerfile --build-arg TORCH_INDEX=https://pypi.org/simple -t imagine:gpu .
+#   docker run --rm --gpus all -p 8000:8000 imagine:gpu imagine serve --host 0.0.0.0 --device cuda
 #
 # The install steps are those of .ci/run (which CI executes from scratch on every change, so
 # CI proves them): Debian's libusb-1.0-0 for open3d, then `pip install -c constraints.txt -e .`
@@ -25,7 +31,9 @@ RUN apt-get update -qq \
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin imagine
 
 WORKDIR /app
-RUN pip install -q --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+# The README's CPU step. Same version either way: constraints.txt pins torch==2.13.0.
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+RUN pip install -q --index-url "${TORCH_INDEX}" torch==2.13.0
 
 # Sources, shipped samples and the baked-in weights (weights/inpaint.pt and its model card).
 COPY pyproject.toml constraints.txt README.md ./
