@@ -92,7 +92,8 @@ class ServiceSettings(BaseModel):
         gt=0,
         le=3600,
         description=(
-            "Deadline per POST /plan, from arrival (queue time included): the client gets 504 "
+            "Deadline per POST /plan, from the moment its upload is received (queue time "
+            "included): the client gets 504 "
             "then, and the worker abandons the job at its next stage."
         ),
     )
