@@ -315,8 +315,8 @@ def _lambda_search(
     OUT/lambda_search.json)."""
     cands = cfg.candidates()
     if len(cands) == 1:
-        return {"chosen": trust_label(cands[0]), "source": "given (--lambda)", "means": {},
-                "scenes": []}
+        source = "given (--lambda)" if cfg.lam is not None else "the only candidate"
+        return {"chosen": trust_label(cands[0]), "source": source, "means": {}, "scenes": []}
     chosen = select_scenes(train, cfg.train_scenes)
     if not chosen:
         raise ValueError(
