@@ -60,7 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="Output folder: results.json, reproduction.md, img/, and the caches "
                    "that make a rerun skip finished work.")
     p.add_argument("--weights", default=None, metavar="W",
-                   help="Inpainting weights (default weights/inpaint.pt).")
+                   help="Inpainting weights (default inpaint.pt in $IMAGINE_WEIGHTS_DIR, else "
+                   "weights/inpaint.pt).")
     p.add_argument("--docs", default="docs/RESULTS.md", metavar="FILE",
                    help="Markdown file whose '## Reproduction' section is replaced in place "
                    "(figures go to FILE's folder/img/; default docs/RESULTS.md).")
@@ -136,7 +137,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_reproduce(args: argparse.Namespace) -> int:
     # Imported here: torch and numba come with them, and ``imagine --help`` only registers.
-    from perception.inpainting.infer import DEFAULT_WEIGHTS
+    from perception.inpainting.infer import default_weights
     from planning.results.run import ReproConfig, reproduce, with_quick
     from planning.simulate import SimConfig
 
@@ -145,7 +146,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
     cfg = ReproConfig(
         data=Path(args.data),
         out=Path(args.out),
-        weights=Path(args.weights) if args.weights else DEFAULT_WEIGHTS,
+        weights=Path(args.weights) if args.weights else default_weights(),
         docs=None if args.no_docs else Path(args.docs),
         sk_root=Path(args.sk_root) if args.sk_root else None,
         stereo_labels=args.stereo_labels,

@@ -49,7 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--weights",
         type=Path,
         default=None,
-        help="inpainting checkpoint (default weights/inpaint.pt; if that is absent the "
+        help="inpainting checkpoint (default inpaint.pt in $IMAGINE_WEIGHTS_DIR, else in "
+        "weights/; if that is absent the "
         "service runs and refuses unknown=inpaint with 503)",
     )
     serve.add_argument(
@@ -58,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="DeepLabv3+ checkpoint for images sent without labels; backbone, classes "
         "(20 SemanticKITTI or 19 Cityscapes) and input scale are read from the file "
-        "(default weights/segmenter.pt when present)",
+        "(default segmenter.pt in $IMAGINE_WEIGHTS_DIR, else in weights/, when present)",
     )
     serve.add_argument(
         "--no-segmenter",

@@ -16,10 +16,10 @@ import numpy as np
 from perception.grid import GridSpec
 from perception.pipeline import DisparitySource
 from perception.segmentation.segmenter import (
-    DEFAULT_SEGMENTER_WEIGHTS,
     Segmenter,
     SegmenterLike,
     default_segmenter,
+    default_segmenter_weights,
 )
 from perception.stereo.sgbm import SgbmConfig
 from service.plan import Models
@@ -50,14 +50,15 @@ def load_inpainter(settings: ServiceSettings) -> tuple[object | None, str | None
 
 def load_segmenter(settings: ServiceSettings) -> tuple[SegmenterLike | None, str | None]:
     """(``Segmenter``, None) or (None, why not). ``seg_weights`` None: the shipped
-    weights/segmenter.pt when present. Backbone, label space and input scale come from the
-    checkpoint (``Segmenter.load``). Raises if an explicitly configured one fails to load."""
+    segmenter.pt of the weights folder (``$IMAGINE_WEIGHTS_DIR`` or ``weights/``) when present.
+    Backbone, label space and input scale come from the checkpoint (``Segmenter.load``). Raises if an explicitly configured one fails to load."""
     if not settings.segmenter:
         return None, "segmentation disabled (--no-segmenter)"
     if settings.seg_weights is not None:
         return Segmenter.load(settings.seg_weights, device=settings.device), None
-    if not DEFAULT_SEGMENTER_WEIGHTS.is_file():
-        return None, f"{DEFAULT_SEGMENTER_WEIGHTS} not found and no --seg-weights given"
+    default = default_segmenter_weights()  # follows IMAGINE_WEIGHTS_DIR at start-up time
+    if not default.is_file():
+        return None, f"{default} not found and no --seg-weights given"
     return default_segmenter(settings.device), None
 
 

@@ -20,7 +20,8 @@ class ServiceSettings(BaseModel):
     weights: Path | None = Field(
         default=None,
         description=(
-            "Inpainting checkpoint. None: the shipped default (weights/inpaint.pt); if that file "
+            "Inpainting checkpoint. None: the shipped default (inpaint.pt in $IMAGINE_WEIGHTS_DIR, "
+            "else weights/inpaint.pt); if that file "
             "is absent the service still starts and answers unknown=inpaint with 503."
         ),
     )
@@ -33,7 +34,8 @@ class ServiceSettings(BaseModel):
         description=(
             "DeepLabv3+ checkpoint for images sent without labels (any file "
             "perception.segmentation.segmenter.Segmenter.load reads: backbone, label space and "
-            "input scale come from the file). None: the shipped weights/segmenter.pt; if that "
+            "input scale come from the file). None: the shipped segmenter.pt ($IMAGINE_WEIGHTS_DIR "
+            "or weights/); if that "
             "is absent, such requests get a 422 asking for labels."
         ),
     )

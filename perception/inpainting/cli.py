@@ -184,7 +184,8 @@ def _register_eval(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", required=True, help="pair directory (DIR/XX/NNNNNN.npz)")
     p.add_argument(
-        "--weights", default=None, help="inpainting weights (default weights/inpaint.pt)"
+        "--weights", default=None,
+        help="inpainting weights (default inpaint.pt in $IMAGINE_WEIGHTS_DIR, else weights/)",
     )
     p.add_argument("--sequences", nargs="+", default=["10"], help="sequences (default 10)")
     p.add_argument("--out", default=None, help="write results.json, results.md, examples.png here")
@@ -434,7 +435,8 @@ def _register_inpaint(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--input", required=True, help="input PNG")
     p.add_argument("--out", required=True, help="output PNG of the completed map")
     p.add_argument(
-        "--weights", default=None, help="inpainting weights (default weights/inpaint.pt)"
+        "--weights", default=None,
+        help="inpainting weights (default inpaint.pt in $IMAGINE_WEIGHTS_DIR, else weights/)",
     )
     p.add_argument(
         "--prob", default=None,

@@ -30,11 +30,23 @@ from perception.inpainting.fusion import NearestFusion, fuse_nearest, fused_deci
 from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet
 from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
+from perception.weights_dir import WEIGHTS_DIR_ENV, weights_file
 
-__all__ = ["Inpainter", "InpaintResult", "DEFAULT_WEIGHTS"]
+__all__ = ["Inpainter", "InpaintResult", "default_weights"]
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "weights" / "inpaint.pt"
-"""``weights/inpaint.pt`` at the repository root."""
+
+def default_weights() -> Path:
+    """The shipped ``inpaint.pt``: in ``$IMAGINE_WEIGHTS_DIR`` when set, else ``weights/`` at
+    the repository root (``perception.weights_dir``), resolved at each call."""
+    return weights_file("inpaint.pt")
+
+
+def __getattr__(name: str) -> Path:
+    # ``DEFAULT_WEIGHTS`` stays importable, but is computed on access so that it follows
+    # IMAGINE_WEIGHTS_DIR rather than freezing the source tree's path at import time.
+    if name == "DEFAULT_WEIGHTS":
+        return default_weights()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True)
@@ -125,13 +137,15 @@ class Inpainter:
     def default(
         cls, device: str = "cpu", threads: int | None = None, precision: str = "fp32"
     ) -> Inpainter:
-        """Load the shipped ``weights/inpaint.pt``."""
-        if not DEFAULT_WEIGHTS.is_file():
+        """Load the shipped ``inpaint.pt`` (``default_weights()``)."""
+        path = default_weights()
+        if not path.is_file():
             raise FileNotFoundError(
-                f"{DEFAULT_WEIGHTS}: shipped inpainting weights not found (train with "
-                f"'imagine train' and copy RUN_DIR/inpaint.pt there)"
+                f"{path}: shipped inpainting weights not found (set {WEIGHTS_DIR_ENV} to the "
+                f"folder holding inpaint.pt, or train with 'imagine train' and copy "
+                f"RUN_DIR/inpaint.pt there)"
             )
-        return cls.load(DEFAULT_WEIGHTS, device=device, threads=threads, precision=precision)
+        return cls.load(path, device=device, threads=threads, precision=precision)
 
     @torch.inference_mode()
     def predict_working(

@@ -41,19 +41,33 @@ from perception.segmentation.deeplab import (
     build_deeplabv3plus,
     normalise_image,
 )
+from perception.weights_dir import WEIGHTS_DIR_ENV, weights_file
 
 __all__ = [
     "SegmenterLike",
     "Segmenter",
     "LabelSpace",
-    "DEFAULT_SEGMENTER_WEIGHTS",
+    "default_segmenter_weights",
     "default_segmenter",
     "export_segmenter",
     "detect_architecture",
 ]
 
-DEFAULT_SEGMENTER_WEIGHTS = Path(__file__).resolve().parents[2] / "weights" / "segmenter.pt"
-"""``weights/segmenter.pt`` at the repository root."""
+
+
+def default_segmenter_weights() -> Path:
+    """The shipped ``segmenter.pt``: in ``$IMAGINE_WEIGHTS_DIR`` when set, else ``weights/`` at
+    the repository root (``perception.weights_dir``), resolved at each call."""
+    return weights_file("segmenter.pt")
+
+
+def __getattr__(name: str) -> Path:
+    # ``DEFAULT_SEGMENTER_WEIGHTS`` stays importable, computed on access so that it follows
+    # IMAGINE_WEIGHTS_DIR instead of freezing the source tree's path at import time.
+    if name == "DEFAULT_SEGMENTER_WEIGHTS":
+        return default_segmenter_weights()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 LabelSpace = Literal["semantic_kitti", "cityscapes"]
 _CLASSES_OF: dict[str, int] = {"semantic_kitti": NUM_TRAIN, "cityscapes": 19}
@@ -171,24 +185,27 @@ class Segmenter:
 
     @classmethod
     def default(cls, device: str | torch.device = "cpu") -> Segmenter:
-        """The shipped ``weights/segmenter.pt`` (see ``weights/SEGMENTER_CARD.md``)."""
-        if not DEFAULT_SEGMENTER_WEIGHTS.is_file():
+        """The shipped ``segmenter.pt`` (``default_segmenter_weights()``; see
+        ``weights/SEGMENTER_CARD.md``)."""
+        path = default_segmenter_weights()
+        if not path.is_file():
             raise FileNotFoundError(
-                f"{DEFAULT_SEGMENTER_WEIGHTS}: shipped segmentation weights not found (train "
-                "with `imagine train-seg` and copy RUN/segmenter.pt there, or pass a "
-                "checkpoint / per-pixel labels explicitly)")
-        return cls.load(DEFAULT_SEGMENTER_WEIGHTS, device=device)
+                f"{path}: shipped segmentation weights not found (set {WEIGHTS_DIR_ENV} to the "
+                "folder holding segmenter.pt, or train with `imagine train-seg` and copy "
+                "RUN/segmenter.pt there, or pass a checkpoint / per-pixel labels explicitly)")
+        return cls.load(path, device=device)
 
 
 @lru_cache(maxsize=2)
-def _default_cached(device: str) -> Segmenter:
+def _default_cached(device: str, path: Path) -> Segmenter:
+    # Keyed by the path too: a changed IMAGINE_WEIGHTS_DIR must not return the old model.
     return Segmenter.default(device)
 
 
 def default_segmenter(device: str = "cpu") -> Segmenter:
     """The shipped segmenter, loaded once per process and device (``Segmenter.default``).
     Raises ``FileNotFoundError`` naming ``weights/segmenter.pt`` when it is missing."""
-    return _default_cached(str(device))
+    return _default_cached(str(device), default_segmenter_weights())
 
 
 def export_segmenter(

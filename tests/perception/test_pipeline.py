@@ -162,7 +162,7 @@ def test_lidar_points_give_the_same_bev_as_scan_to_bev():
 def test_default_segmenter_missing_is_a_clear_error(tmp_path, monkeypatch, scene_frame):
     frame, calib = scene_frame
     missing = tmp_path / "weights" / "segmenter.pt"
-    monkeypatch.setattr(segmenter_mod, "DEFAULT_SEGMENTER_WEIGHTS", missing)
+    monkeypatch.setenv("IMAGINE_WEIGHTS_DIR", str(missing.parent))
     segmenter_mod._default_cached.cache_clear()
     try:
         with pytest.raises(FileNotFoundError, match="segmenter.pt.*not found"):

@@ -95,9 +95,7 @@ def test_corrupt_weights_fail_readiness_and_plans(tmp_path, lidar_files) -> None
 
 
 def test_missing_default_weights_refuses_inpaint_only(tmp_path, lidar_files, monkeypatch) -> None:
-    import perception.inpainting.infer as infer
-
-    monkeypatch.setattr(infer, "DEFAULT_WEIGHTS", tmp_path / "absent.pt")
+    monkeypatch.setenv("IMAGINE_WEIGHTS_DIR", str(tmp_path))  # no inpaint.pt there
     with TestClient(create_app(ServiceSettings(warmup=False))) as c:
         wait_ready(c)
         assert c.get("/readyz").json()["models"]["inpainter"]["loaded"] is False

@@ -34,7 +34,7 @@ def test_no_segmenter_and_missing_default(tmp_path, monkeypatch) -> None:
     seg, err = load_segmenter(ServiceSettings(segmenter=False))
     assert seg is None and "--no-segmenter" in err
     missing = tmp_path / "segmenter.pt"
-    monkeypatch.setattr(models_module, "DEFAULT_SEGMENTER_WEIGHTS", missing)
+    monkeypatch.setenv("IMAGINE_WEIGHTS_DIR", str(tmp_path))
     seg, err = load_segmenter(ServiceSettings())
     assert seg is None and str(missing) in err
 

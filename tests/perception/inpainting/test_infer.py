@@ -81,9 +81,11 @@ def test_name_version_and_input_errors(export):
 def test_missing_file_and_default(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         Inpainter.load(tmp_path / "nope.pt")
-    monkeypatch.setattr(infer, "DEFAULT_WEIGHTS", tmp_path / "weights" / "inpaint.pt")
-    with pytest.raises(FileNotFoundError, match="inpaint.pt"):
+    monkeypatch.setenv("IMAGINE_WEIGHTS_DIR", str(tmp_path / "weights"))
+    with pytest.raises(FileNotFoundError, match="inpaint.pt") as exc:
         Inpainter.default()
+    assert str(tmp_path / "weights" / "inpaint.pt") in str(exc.value)
+    assert "IMAGINE_WEIGHTS_DIR" in str(exc.value)
     assert Path(infer.__file__).resolve().parents[2].joinpath("weights").name == "weights"
 
 
