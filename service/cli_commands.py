@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from service.cli import CliError
+
+# service.decode.LabelsFormat's values, spelled out so that building the parser does not import
+# the service's decoders (cv2, fastapi); tests/service/test_client_cli.py checks they agree.
+LABELS_FORMATS: tuple[str, ...] = ("kitti_raw", "cityscapes_train", "kitti_rgb", "cityscapes_rgb")
 
 __all__ = ["register"]
 
@@ -21,6 +26,20 @@ def _positive(kind: type, minimum: float):  # noqa: ANN202 - argparse type facto
         return value
 
     return parse
+
+
+class _DeprecatedAlias(argparse.Action):
+    """Stores like its replacement (same ``dest``) and says once on stderr which to use."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: object,
+        option_string: str | None = None,
+    ) -> None:
+        print(f"imagine client: {option_string} is deprecated, use --{self.dest}", file=sys.stderr)
+        setattr(namespace, self.dest, values)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -139,12 +158,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="post every stereo pair or scan of a folder to a running service",
         description=(
             "Batch client: posts each frame (KITTI image_2/ + image_3/, velodyne/ + labels/, "
-            "or flat NAME_left.png/NAME_right.png, NAME.bin/NAME.label), writes NAME.json and "
+            "or flat NAME_left.png/NAME_right.png, NAME.bin/NAME.label, and a bare "
+            "left.png/right.png as in service/samples), writes NAME.json and "
             "NAME.png atomically, skips finished frames, retries 503, writes index.html."
         ),
     )
     client.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
-    client.add_argument("--pairs", type=Path, required=True, help="folder of frames to post")
+    inputs = client.add_mutually_exclusive_group(required=True)
+    inputs.add_argument(
+        "--inputs", type=Path, metavar="DIR",
+        help="folder of frames to post (stereo pairs and/or scans, see above)",
+    )  # fmt: skip
+    # The old name: it suggested stereo pairs only, but scans are posted too. Still accepted,
+    # hidden from --help, with a warning.
+    inputs.add_argument("--pairs", dest="inputs", type=Path, action=_DeprecatedAlias,
+                        help=argparse.SUPPRESS)  # fmt: skip
     client.add_argument("--out", type=Path, required=True, help="output folder")
     client.add_argument(
         "--concurrency", type=_positive(int, 1), default=4, help="requests in flight (4)"
@@ -166,8 +194,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="unknown-space policy (inpaint)",
     )
     client.add_argument(
-        "--retries", type=_positive(int, 0), default=6, help="retries on 503 / connection errors"
-    )
+        "--labels-format", choices=LABELS_FORMATS, default="kitti_raw",
+        help="what the stereo frames' labels images hold (the service's labels_format): raw "
+        "SemanticKITTI ids (kitti_raw, default), Cityscapes train ids, or either palette",
+    )  # fmt: skip
+    client.add_argument(
+        "--retries", type=_positive(int, 0), default=6,
+        help="retries on 503 / connection errors (default 6)",
+    )  # fmt: skip
     client.add_argument(
         "--timeout", type=_positive(float, 0.1), default=120.0, help="seconds per request (120)"
     )
@@ -218,7 +252,7 @@ def run_serve(args: argparse.Namespace) -> int:
 def run_client_cmd(args: argparse.Namespace) -> int:
     from service.client import ClientConfig, find_frames, run_client
 
-    frames = find_frames(args.pairs, args.input)
+    frames = find_frames(args.inputs, args.input)
     cfg = ClientConfig(
         url=args.url,
         goal=args.goal,
@@ -227,6 +261,7 @@ def run_client_cmd(args: argparse.Namespace) -> int:
         concurrency=args.concurrency,
         retries=args.retries,
         timeout_s=args.timeout,
+        labels_format=args.labels_format,
     )
     results = run_client(frames, cfg, args.out)
     failed = [r for r in results if not r.ok]

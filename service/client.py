@@ -5,8 +5,11 @@ Folder layouts (``find_frames``):
 * KITTI: ``image_2/*.png`` + ``image_3/*.png`` (stereo pairs by name), optional ``calib.txt``;
   or SemanticKITTI ``velodyne/*.bin`` + ``labels/*.label`` (scans), optional ``calib.txt``.
   A sequence holding both is sent as stereo unless ``input="lidar"``.
-* flat: ``NAME_left.png`` + ``NAME_right.png`` (optional ``NAME_labels.png``, a 16-bit raw-id
-  image), or ``NAME.bin`` + ``NAME.label``; an optional ``calib.txt`` beside them.
+* flat: ``NAME_left.png`` + ``NAME_right.png`` (optional ``NAME_labels.png``, a per-pixel
+  labels image in ``labels_format``), or ``NAME.bin`` + ``NAME.label``; an optional
+  ``calib.txt`` beside them. A bare ``left.png`` + ``right.png`` (optional ``left_labels.png``
+  or ``labels.png``) is one frame named ``stereo``: the layout of the shipped
+  ``service/samples``, whose folder thus yields ``scan`` and ``stereo``.
 
 For each frame NAME it writes ``NAME.json`` (the response, without the panel) and ``NAME.png``
 (the panel), each atomically; a frame with both files is skipped, so a rerun resumes. A 503
@@ -112,16 +115,21 @@ def find_frames(root: Path, input: Literal["auto", "stereo", "lidar"] = "auto") 
         files = {p.name: p for p in root.iterdir() if p.is_file()}
         for _, path in sorted(files.items()):
             stem, suffix = path.stem, path.suffix.lower()
-            if input != "lidar" and suffix in _IMAGE_EXTS and stem.endswith("_left"):
-                name = stem[: -len("_left")]
-                right = next((files[name + "_right" + e] for e in _IMAGE_EXTS
-                              if name + "_right" + e in files), None)  # fmt: skip
+            if input != "lidar" and suffix in _IMAGE_EXTS and (
+                stem == "left" or stem.endswith("_left")
+            ):
+                prefix = stem[: -len("left")]  # "NAME_", or "" for a bare left.png
+                right = next((files[prefix + "right" + e] for e in _IMAGE_EXTS
+                              if prefix + "right" + e in files), None)  # fmt: skip
                 if right is None:
                     continue
                 f = {"left": path, "right": right, **extra}
-                if name + "_labels.png" in files:
-                    f["labels"] = files[name + "_labels.png"]
-                frames.append(Frame(name, f))
+                label_names = [prefix + "labels.png"] if prefix else ["left_labels.png",
+                                                                      "labels.png"]
+                label = next((files[n] for n in label_names if n in files), None)
+                if label is not None:
+                    f["labels"] = label
+                frames.append(Frame(prefix[:-1] if prefix else "stereo", f))
             elif input != "stereo" and suffix == ".bin" and stem + ".label" in files:
                 frames.append(Frame(stem, {"scan": path, "labels": files[stem + ".label"],
                                            **extra}))  # fmt: skip

@@ -36,7 +36,7 @@ def test_serve_rejects_bad_numbers(capsys) -> None:
 
 
 def test_client_reports_a_folder_without_frames(tmp_path, capsys) -> None:
-    code = main(["client", "--url", "http://127.0.0.1:9", "--pairs", str(tmp_path),
+    code = main(["client", "--url", "http://127.0.0.1:9", "--inputs", str(tmp_path),
                  "--out", str(tmp_path / "out")])  # fmt: skip
     assert code == 2 and "no frames found" in capsys.readouterr().err
 
