@@ -288,7 +288,7 @@ def write_report(out: Path, results: list[FrameResult]) -> Path:
 <style>body{{font-family:sans-serif}} td,th{{vertical-align:top;padding:4px;text-align:left}}
 img{{max-width:100%}} .err{{color:#b00}}</style></head>
 <body><h1>{done} of {len(results)} frames planned</h1>
-<p>Each panel: input BEV | completed BEV | obstacle map with the A* path (start green, goal
+<p>Each panel: input BEV | completed BEV | obstacle map with the A* path (start teal, goal
 blue).</p>
 <table><tr><th>frame</th><th>result</th><th>input BEV | completed BEV | obstacles + path</th></tr>
 {chr(10).join(rows)}

@@ -6,20 +6,21 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from perception.labels import TRAIN_NAMES, TRAIN_RGB
+from perception.labels import INPAINT_RGB, NUM_TRAIN, TRAIN_NAMES, TRAIN_RGB, UNKNOWN_RGB
 from perception.render import render_bev
 from planning.belief import CellSource
 from service.plan import PlanOutcome
 
-__all__ = ["render_panel", "encode_png", "obstacle_image"]
+__all__ = ["render_panel", "encode_png", "obstacle_image", "legend_entries", "SCALE_BAR_M"]
 
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _TITLE_H = 26
 _GAP = 8
 _BG = (255, 255, 255)
 _TEXT = (20, 20, 20)
-# Obstacle-map colours (RGB).
-_FREE = (255, 255, 255)
+# Obstacle-map colours (RGB). Free is a light cream, not white: white is the BEV panels' "to
+# inpaint" (the method's convention), and the legend must tell the two apart.
+_FREE = (250, 244, 222)
 _OBSTACLE = (40, 40, 40)
 _IMAGINED = (150, 70, 160)  # an imagined cell of obstacle probability 1 (shaded by p)
 _IMAGINED_LETHAL = (80, 0, 100)  # imagined cells made walls by lethal_confidence
@@ -27,12 +28,15 @@ _INFLATED = (150, 150, 150)  # lethal through the robot footprint
 _UNKNOWN = (200, 200, 200)
 _UNKNOWN_OCCUPIED = (120, 120, 120)
 _PATH = (230, 30, 30)
-_START = (0, 170, 0)
+_START = (0, 200, 200)  # teal: far from every class colour (vegetation and terrain are green)
 _GOAL = (30, 80, 255)
+_SCALE_BAR = (0, 0, 0)
+SCALE_BAR_M = 10.0
+"""Length of the scale bar drawn on the obstacle panel (metres)."""
 
 
 def obstacle_image(out: PlanOutcome) -> np.ndarray:
-    """(H, W, 3) RGB of the belief A* planned on: observed free white, observed obstacles dark
+    """(H, W, 3) RGB of the belief A* planned on: observed free cream, observed obstacles dark
     (walls), imagined cells shaded from white to purple by their obstacle probability (costs,
     not walls), cells lethal only through the robot footprint mid grey, imagined cells made
     lethal by ``lethal_confidence`` deep purple, unknown cells light grey."""
@@ -82,21 +86,71 @@ def _titled(img: np.ndarray, title: str) -> np.ndarray:
     return np.concatenate([band, img], axis=0)
 
 
-def _legend(width: int, entries: list[tuple[tuple[int, int, int], str]]) -> np.ndarray:
-    sw, row_h = 14, 20
-    text_w = max(cv2.getTextSize(name, _FONT, 0.42, 1)[0][0] for _, name in entries)
-    col_w = sw + text_w + 20
-    per_row = max(1, width // col_w)
-    n_rows = -(-len(entries) // per_row)
-    img = np.full((n_rows * row_h + 6, width, 3), _BG, np.uint8)
-    for k, (rgb, name) in enumerate(entries):
-        x = 6 + (k % per_row) * col_w
-        y = 4 + (k // per_row) * row_h
+def _legend(width: int, entries: list[tuple[tuple[int, int, int] | None, str]]) -> np.ndarray:
+    """Swatches left to right, wrapping at ``width``; a ``None`` colour starts a new row with
+    ``name`` as a heading."""
+    sw, row_h, pad = 14, 20, 6
+    boxes: list[tuple[int, int, tuple[int, int, int] | None, str]] = []
+    x, y = pad, 4
+    for rgb, name in entries:
+        text_w = cv2.getTextSize(name, _FONT, 0.42, 1)[0][0]
+        if rgb is None:  # heading: always its own row start
+            if x > pad:
+                x, y = pad, y + row_h
+            boxes.append((x, y, None, name))
+            x += text_w + 12
+            continue
+        w = sw + 5 + text_w + 16
+        if x > pad and x + w > width:
+            x, y = pad, y + row_h
+        boxes.append((x, y, rgb, name))
+        x += w
+    img = np.full((y + row_h + 2, width, 3), _BG, np.uint8)
+    for bx, by, rgb, name in boxes:
+        if rgb is None:
+            cv2.putText(img, name, (bx, by + sw - 2), _FONT, 0.42, _TEXT, 1, cv2.LINE_AA)
+            continue
         colour = tuple(int(v) for v in rgb)
-        cv2.rectangle(img, (x, y), (x + sw, y + sw), colour, -1)
-        cv2.rectangle(img, (x, y), (x + sw, y + sw), (0, 0, 0), 1)
-        cv2.putText(img, name, (x + sw + 5, y + sw - 2), _FONT, 0.42, _TEXT, 1, cv2.LINE_AA)
+        cv2.rectangle(img, (bx, by), (bx + sw, by + sw), colour, -1)
+        cv2.rectangle(img, (bx, by), (bx + sw, by + sw), (0, 0, 0), 1)
+        cv2.putText(img, name, (bx + sw + 5, by + sw - 2), _FONT, 0.42, _TEXT, 1, cv2.LINE_AA)
     return img
+
+
+def legend_entries(out: PlanOutcome) -> list[tuple[tuple[int, int, int] | None, str]]:
+    """The legend, always the same entries in the same order (every class, every obstacle-map
+    state), so panels of different scenes read alike; only the "unknown, planned as" entry
+    follows the request's unknown policy. ``None`` colours are row headings."""
+    as_occupied = out.unknown.value == "occupied"
+    return [
+        (None, "BEV:"),
+        *[(tuple(int(v) for v in TRAIN_RGB[c]), TRAIN_NAMES[c]) for c in range(1, NUM_TRAIN)],
+        (INPAINT_RGB, "to inpaint"),
+        (UNKNOWN_RGB, "unknown (outside the sensor's view)"),
+        (None, "obstacles:"),
+        (_FREE, "free"),
+        (_OBSTACLE, "observed obstacle (wall)"),
+        (_IMAGINED, "imagined: shade = obstacle probability (a cost, not a wall)"),
+        (_INFLATED, "robot footprint (wall)"),
+        (_IMAGINED_LETHAL, "imagined above lethal confidence (wall)"),
+        (_UNKNOWN_OCCUPIED if as_occupied else _UNKNOWN,
+         "unknown, planned as " + ("occupied" if as_occupied else "free")),
+        (_PATH, "path"),
+        (_START, "start"),
+        (_GOAL, "goal"),
+    ]
+
+
+def _draw_scale_bar(img: np.ndarray, resolution_m: float, scale: int) -> None:
+    """A ``SCALE_BAR_M`` bar with its label in the bottom-left corner of a map image."""
+    length = int(round(SCALE_BAR_M / resolution_m * scale))
+    if length < 4 or length > img.shape[1] - 20:
+        return  # a bar that does not fit would mislead more than none
+    x0, y0 = 10, img.shape[0] - 12
+    # A white halo so the bar reads on dark obstacle cells too.
+    cv2.rectangle(img, (x0 - 2, y0 - 18), (x0 + length + 2, y0 + 6), _BG, -1)
+    cv2.rectangle(img, (x0, y0), (x0 + length - 1, y0 + 3), _SCALE_BAR, -1)
+    cv2.putText(img, f"{SCALE_BAR_M:g} m", (x0, y0 - 5), _FONT, 0.42, _TEXT, 1, cv2.LINE_AA)
 
 
 def render_panel(out: PlanOutcome, scale: int = 2) -> np.ndarray:
@@ -105,6 +159,7 @@ def render_panel(out: PlanOutcome, scale: int = 2) -> np.ndarray:
     after = _up(render_bev(out.classes, out.input_mask & (out.classes == 0)), scale)
     obst = _up(obstacle_image(out), scale)
     _draw_path(obst, out, scale)
+    _draw_scale_bar(obst, out.grid.resolution, scale)
     after_title = {
         "inpaint": f"inpainted ({out.model[0]})" if out.model else "inpainted",
         "free": "unknown = free",
@@ -119,28 +174,7 @@ def render_panel(out: PlanOutcome, scale: int = 2) -> np.ndarray:
     h = panels[0].shape[0]
     gap = np.full((h, _GAP, 3), _BG, np.uint8)
     row = np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
-    present = np.union1d(np.unique(out.input_classes), np.unique(out.classes))
-    entries: list[tuple[tuple[int, int, int], str]] = [
-        (tuple(int(v) for v in TRAIN_RGB[c]), TRAIN_NAMES[c]) for c in present.tolist() if c
-    ]
-    as_occupied = out.unknown.value == "occupied"
-    entries += [
-        ((255, 255, 255), "to inpaint"),
-        ((100, 100, 100), "unknown"),
-        (_OBSTACLE, "observed obstacle (wall)"),
-        (_IMAGINED, "imagined: shade = obstacle probability (a cost, not a wall)"),
-    ]
-    if bool((out.occupied & (out.source != CellSource.OBSERVED_OBSTACLE)).any()):
-        entries += [(_INFLATED, "robot footprint (wall)"),
-                    (_IMAGINED_LETHAL, "imagined above lethal confidence (wall)")]
-    entries += [
-        (_UNKNOWN_OCCUPIED if as_occupied else _UNKNOWN,
-         "unknown, planned as " + ("occupied" if as_occupied else "free")),
-        (_PATH, "path"),
-        (_START, "start"),
-        (_GOAL, "goal"),
-    ]
-    return np.concatenate([row, _legend(row.shape[1], entries)], axis=0)
+    return np.concatenate([row, _legend(row.shape[1], legend_entries(out))], axis=0)
 
 
 def encode_png(rgb: np.ndarray) -> bytes:
