@@ -49,8 +49,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "mask, per-class IoU, obstacle accuracy) against nearest and majority fills; run "
             "the replanning study (the method's Table 1) on many scenes for the input, "
             "inpainted (trust-aware), argmax (the method's walls), nearest-fill and GT maps with bootstrap confidence "
-            "intervals; draw the method's Figures 4 and 5; and replace the '## Reproduction' "
-            "section of --docs. Resumable: finished scenes are read back from --out."
+            "intervals; draw the method's Figures 4 and 5; and, only when --docs FILE is given, "
+            "replace the '## Reproduction' section of FILE. Resumable: finished scenes are read back from --out."
         ),
     )
     p.add_argument("--data", required=True, metavar="DIR",
@@ -62,11 +62,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", default=None, metavar="W",
                    help="Inpainting weights (default inpaint.pt in $IMAGINE_WEIGHTS_DIR, else "
                    "weights/inpaint.pt).")
-    p.add_argument("--docs", default="docs/RESULTS.md", metavar="FILE",
+    # No default: a results file in the tree is rewritten only when someone names it, never as
+    # a side effect of trying the command.
+    p.add_argument("--docs", default=None, metavar="FILE",
                    help="Markdown file whose '## Reproduction' section is replaced in place "
-                   "(figures go to FILE's folder/img/; default docs/RESULTS.md).")
+                   "(figures go to FILE's folder/img/), e.g. docs/RESULTS.md. Default: none, "
+                   "everything goes to --out only.")
     p.add_argument("--no-docs", action="store_true",
-                   help="Write only into --out, leave --docs alone.")
+                   help="Write only into --out (the default now; kept for old scripts).")
     p.add_argument("--sk-root", metavar="ROOT",
                    help="SemanticKITTI root (sequences/XX/image_2, image_3), for the stereo study.")
     p.add_argument("--stereo", action=argparse.BooleanOptionalAction, default=None,
@@ -141,13 +144,16 @@ def run_reproduce(args: argparse.Namespace) -> int:
     from planning.results.run import ReproConfig, reproduce, with_quick
     from planning.simulate import SimConfig
 
+    if args.docs and args.no_docs:
+        raise ValueError("--docs FILE and --no-docs contradict each other: give one")
+
     explicit = {k for k in _QUICK_FIELDS if getattr(args, k) is not None}
     given = {k: getattr(args, k) for k in explicit}
     cfg = ReproConfig(
         data=Path(args.data),
         out=Path(args.out),
         weights=Path(args.weights) if args.weights else default_weights(),
-        docs=None if args.no_docs else Path(args.docs),
+        docs=Path(args.docs) if args.docs else None,
         sk_root=Path(args.sk_root) if args.sk_root else None,
         stereo_labels=args.stereo_labels,
         stereo_geometry=args.stereo_geometry,

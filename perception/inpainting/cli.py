@@ -72,8 +72,10 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         "--threads", type=positive_int, default=None, help="torch threads (default: torch's)"
     )
     p.add_argument(
-        "--val-sequences", nargs="+", default=["10"],
-        help="validation sequences, held out from training (default 10)",
+        "--val-sequences", nargs="+", required=True, metavar="XX",
+        help="validation sequences, held out from training and used to pick the best epoch "
+        "(required, no default: e.g. 13 14; not 10, the test sequence, or the test score "
+        "chooses the model)",
     )
     p.add_argument(
         "--val-max", type=int, default=200, help="validation pairs at most (default 200)"

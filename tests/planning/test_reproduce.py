@@ -410,3 +410,23 @@ def test_planning_truth_picks_voxel_or_world(tiny: tuple[Path, Path]) -> None:
     assert src == "target_world" and np.array_equal(gt, world)
     with pytest.raises(ValueError, match="planning truth"):
         ReproConfig(data=data, out=data, planning_truth="lidar")
+
+
+def test_docs_are_written_only_when_named(tmp_path: Path, monkeypatch, capsys) -> None:
+    import planning.results.run as run_mod
+
+    seen: list = []
+
+    def fake_reproduce(cfg):  # noqa: ANN001, ANN202 - records the config, computes nothing
+        seen.append(cfg)
+        return {"planning": {"lidar": {"targets": []}}, "timing_s": {"total": 0.0}}
+
+    monkeypatch.setattr(run_mod, "reproduce", fake_reproduce)
+    monkeypatch.chdir(tmp_path)  # where the old default docs/RESULTS.md would have been
+    base = ["reproduce", "--data", "d", "--out", "o", "--weights", "w.pt"]
+    assert main(base) == 0 and seen[-1].docs is None
+    assert main([*base, "--no-docs"]) == 0 and seen[-1].docs is None
+    assert main([*base, "--docs", "r.md"]) == 0 and seen[-1].docs == Path("r.md")
+    assert "'## Reproduction' section of r.md" in capsys.readouterr().err
+    assert main([*base, "--docs", "r.md", "--no-docs"]) == 2
+    assert "contradict" in capsys.readouterr().err and len(seen) == 3

@@ -95,11 +95,23 @@ def test_inpaint_png_cli(export, tmp_path, capsys):
 def test_train_cli(tiny_pairs, tmp_path, capsys):
     run = tmp_path / "run"
     args = ["train", "--data", str(tiny_pairs), "--out", str(run), "--size", "32", "--batch", "2",
-            "--width", "4", "--epochs", "1", "--no-progress"]  # fmt: skip
+            "--width", "4", "--epochs", "1", "--no-progress", "--val-sequences", "10"]  # fmt: skip
     assert main(args + ["--max-steps", "1"]) == 0
     assert (run / "checkpoint.pt").is_file()
     assert main(args) == 2
     assert "--resume" in capsys.readouterr().err
     assert main(args + ["--resume", "--bf16"]) == 0
     assert (run / "inpaint.pt").is_file() and (run / "log.csv").is_file()
-    assert main(["train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r")]) == 2
+    assert main(["train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"),
+                 "--val-sequences", "13"]) == 2
+
+
+def test_train_has_no_default_validation_sequence(tiny_pairs, tmp_path, capsys):
+    # A default of 10 (the test sequence) picked the best epoch on the test score.
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--data", str(tiny_pairs), "--out", str(tmp_path / "run")])
+    assert exc.value.code == 2 and "--val-sequences" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(required, no default" in text and "not 10, the test sequence" in text
