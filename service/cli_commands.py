@@ -129,8 +129,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--request-timeout",
         type=_positive(float, 0.001),
         default=10.0,
-        help="seconds a POST /plan may take from arrival, queue included; then 504 and the "
-        "worker abandons the job at its next stage (10)",
+        help="seconds a POST /plan may take once its upload is received, queue included; then "
+        "504 and the worker abandons the job at its next stage (10)",
     )
     serve.add_argument(
         "--max-stereo-mpx",
