@@ -1,5 +1,5 @@
 """Geometry decides obstacles: piecewise ground planes, height above ground, and the rule that
-combines the geometric obstacle / free decision with the semantic class grid (DESIGN.md 4c).
+combines the geometric obstacle / free decision with the semantic class grid (docs/ARCHITECTURE.md, *Conventions*).
 
 Frames and units: points are (N, 3) metres in the velodyne frame (x forward, y left, z up);
 grids follow ``perception.grid.GridSpec`` (``(row, col)``, image order).

@@ -1,7 +1,7 @@
 """The SemanticKITTI class table and vectorised lookups between raw ids, train ids and colours.
 
-Facts from ``shared/reference/SEMANTIC_KITTI_FORMAT.md`` section 2. Two project decisions
-(DESIGN.md section 4) differ from the plain ``learning_map``:
+Facts from SemanticKITTI's class table (semantic-kitti.yaml). Two project decisions
+(docs/ARCHITECTURE.md, *Conventions*) differ from the plain ``learning_map``:
 
 * raw ``other-structure`` (52) maps to building (train 13) instead of being ignored;
 * moving classes (raw 252-259) are dropped (train 0) by default: the world is assumed static.

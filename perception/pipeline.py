@@ -1,4 +1,4 @@
-"""The shared stages from sensor input to a semantic BEV (DESIGN.md section 2).
+"""The shared stages from sensor input to a semantic BEV (docs/ARCHITECTURE.md, *Data flow*).
 
 One function per arrow; the service, the CLI and the evaluation call these and nothing else::
 

@@ -1,6 +1,6 @@
 """BEV training pairs on disk, random masks, augmentation and the epoch sampler.
 
-Pairs (DESIGN.md section 5) are ``DIR/XX/NNNNNN.npz`` (XX = two-digit sequence) with ``input``
+Pairs (docs/ARCHITECTURE.md, *Formats*) are ``DIR/XX/NNNNNN.npz`` (XX = two-digit sequence) with ``input``
 (H, W) uint8 train ids (0 = unknown), ``mask`` (H, W) bool (to inpaint), ``target`` (H, W)
 uint8 voxel ground truth (0 = none) and optionally ``target_world`` (complete world truth of
 the synthetic data, 0 = none).

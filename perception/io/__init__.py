@@ -1,4 +1,4 @@
-"""SemanticKITTI / KITTI-odometry file formats (see shared/reference/SEMANTIC_KITTI_FORMAT.md).
+"""SemanticKITTI / KITTI-odometry file formats (docs/ARCHITECTURE.md, *Formats*).
 
 Every reader validates sizes and names the file in its error; every writer is atomic.
 """

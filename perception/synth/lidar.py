@@ -1,6 +1,6 @@
 """An HDL-64E-like spinning lidar, simulated by ray casting a semantic triangle mesh.
 
-Facts behind the defaults: ``shared/reference/SEMANTIC_KITTI_FORMAT.md`` section 5 (64 beams
+Facts behind the defaults: the HDL-64E's published specification (64 beams
 over +2.0 to -24.8 deg, ~2048 firings per turn at 10 Hz, 1.73 m mount, ~2 cm range noise,
 ~120 m range on bright targets and ~50 m on dark pavement, no return -> no point, the ego car
 body blocks returns closer than ~2.5 m).
