@@ -20,6 +20,7 @@ from typing import Annotated
 
 from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
 from fastapi.responses import JSONResponse, Response
+from fastapi_offline import FastAPIOffline
 from starlette.datastructures import UploadFile as StarletteUpload
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -248,7 +249,9 @@ def create_app(settings: ServiceSettings | None = None, grid: GridSpec = DEFAULT
         finally:
             runtime.pool.shutdown()
 
-    app = FastAPI(
+    # FastAPIOffline serves Swagger UI and ReDoc from files in the package: /docs works with no
+    # internet (FastAPI's own pages load their scripts from a CDN).
+    app = FastAPIOffline(
         title="planning-by-imagining",
         version=_package_version(),
         description=(

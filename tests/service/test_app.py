@@ -543,3 +543,13 @@ def test_images_without_labels_go_through_the_segmenter(tmp_path, settings) -> N
         r = c.post("/plan", files=files, data={"goal": "10,0", "unknown": "free"})
         assert r.status_code == 200, r.text
         assert r.json()["timings_ms"]["segmentation"] > 0
+
+
+def test_docs_work_offline(client: TestClient) -> None:
+    for page in ("/docs", "/redoc"):
+        r = client.get(page)
+        assert r.status_code == 200 and "text/html" in r.headers["content-type"]
+        assert "cdn.jsdelivr" not in r.text and "unpkg.com" not in r.text
+    html = client.get("/docs").text
+    js = html.split('src="')[1].split('"')[0]
+    assert client.get(js).status_code == 200  # the Swagger UI script is served locally
