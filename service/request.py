@@ -21,9 +21,14 @@ from functools import lru_cache
 import numpy as np
 
 from perception.grid import GridSpec
-from perception.io import Calib, calib_from_fields, kitti_image_size, validate_calib
+from perception.io import (
+    Calib,
+    calib_from_fields,
+    kitti_image_size,
+    nominal_kitti_calib,
+    validate_calib,
+)
 from perception.labels import looks_like_train_ids, raw_to_train
-from perception.synth.stereo import kitti_calib
 from service.decode import (
     MAX_IMAGE_PIXELS,
     LabelsFormat,
@@ -105,7 +110,7 @@ class PlanJob:
 @lru_cache(maxsize=1)
 def default_calib() -> Calib:
     """The calibration used when a request has none: the synthetic KITTI-like rig."""
-    return kitti_calib()
+    return nominal_kitti_calib()
 
 
 def input_kind(present: set[str]) -> str:

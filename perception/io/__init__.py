@@ -8,6 +8,7 @@ from perception.io.calib import (
     Calib,
     calib_from_fields,
     format_calib_text,
+    nominal_kitti_calib,
     parse_calib_fields,
     parse_calib_text,
     read_calib,
@@ -54,7 +55,7 @@ from perception.io.voxels import (
 
 __all__ = [
     "CALIB_KEYS", "Calib", "format_calib_text", "parse_calib_text", "read_calib", "write_calib",
-    "parse_calib_fields", "calib_from_fields", "validate_calib",
+    "parse_calib_fields", "calib_from_fields", "validate_calib", "nominal_kitti_calib",
     "image_size", "read_disparity_png", "read_image", "write_image",
     "cam_poses_from_velo", "read_poses", "read_times", "velo_poses", "write_poses", "write_times",
     "join_label", "read_labels", "read_scan", "scan_point_count", "split_label", "write_labels",

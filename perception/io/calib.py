@@ -26,6 +26,7 @@ __all__ = [
     "parse_calib_fields",
     "calib_from_fields",
     "validate_calib",
+    "nominal_kitti_calib",
     "format_calib_text",
     "CALIB_KEYS",
 ]
@@ -226,6 +227,27 @@ def parse_calib_text(text: str, source: str = "calib") -> Calib:
     """Parse a KITTI calibration text (any layout of ``parse_calib_fields``) -> ``Calib``; Tr
     is required. ``source`` names it in errors."""
     return calib_from_fields(parse_calib_fields(text, source), source)
+
+
+def nominal_kitti_calib() -> Calib:
+    """A KITTI-like calibration: the colour pair of KITTI odometry sequence 03 (fx = fy =
+    721.5377 px, principal point (609.5593, 172.854) px, baseline 0.5327 m) with the nominal
+    velodyne mount (axes swapped to the camera's, velodyne 0.27 m behind and 0.08 m above
+    cam0). The service uses it when a request sends no calibration, and its Tr when a
+    stereo-only calibration has none; the synthetic rig (``perception.synth.stereo``) is the
+    same camera."""
+    k = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
+
+    def proj(tx: float) -> np.ndarray:
+        p = np.zeros((3, 4))
+        p[:, :3] = k
+        p[0, 3] = tx
+        return p
+
+    tr = np.zeros((3, 4))
+    tr[:, :3] = [[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]
+    tr[:, 3] = (0.0, -0.08, -0.27)
+    return Calib(P0=proj(0.0), P1=proj(-387.5744), P2=proj(44.85728), P3=proj(-339.5242), Tr=tr)
 
 
 def validate_calib(calib: Calib, source: str = "calib", check_tr: bool = True) -> None:

@@ -384,3 +384,11 @@ def test_sequence_lists_and_reads(tmp_path: Path) -> None:
         s.labels(2)
     with pytest.raises(FileNotFoundError, match="sequence 04 not found"):
         Sequence(tmp_path, "04")
+
+
+def test_nominal_calibration_is_the_synthetic_rig() -> None:
+    from perception.io import nominal_kitti_calib, validate_calib
+    from perception.synth.stereo import kitti_calib
+
+    assert nominal_kitti_calib() == kitti_calib()
+    validate_calib(nominal_kitti_calib())
