@@ -5,9 +5,9 @@ Data (validation only, never trained on, not shipped): KITTI stereo 2015 trainin
 000046_10 from the sample data of a public stereo repository (github.com/mli0603/
 stereo-transformer, ``sample_data/KITTI_2015/training/{image_2,image_3,disp_occ_0}/``; KITTI is
 CC BY-NC-SA 3.0). ``disp_occ_0`` is the benchmark's disparity ground truth, accumulated from
-the Velodyne: it is the lidar truth here. Calibration: the KITTI 2015 colour pair (fx 721.5377,
-cx 609.5593, cy 172.854, baseline 0.5327 m) with the nominal velodyne mount of the service's
-default calibration (the sample ships no calib file).
+the Velodyne: it is the lidar truth here. Calibration: ``perception.io.nominal_kitti_calib`` (the KITTI colour pair, fx 721.5377,
+cx 609.5593, cy 172.854, baseline 0.5327 m, the same in KITTI 2015, with the nominal velodyne
+mount; the sample ships no calib file).
 
 Measures:
 
@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from perception.geometry import OBSTACLE, UNKNOWN, GeometryConfig
 from perception.grid import DEFAULT_GRID as G
 from perception.inpainting.infer import Inpainter
-from perception.io import Calib
+from perception.io import nominal_kitti_calib
 from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
 from perception.pipeline import (
     points_to_bev_map,
@@ -47,22 +47,8 @@ from perception.pipeline import (
 )
 from perception.segmentation.segmenter import Segmenter, default_segmenter
 from perception.stereo.sgbm import SgbmConfig
-from perception.synth.stereo import kitti_calib
 from service.errors import ServiceError
 from service.plan import Models, PlanQuery, StereoInput, Timer, plan
-
-
-def kitti2015_calib() -> Calib:
-    k = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
-
-    def p(tx: float) -> np.ndarray:
-        m = np.zeros((3, 4))
-        m[:, :3] = k
-        m[0, 3] = tx
-        return m
-
-    return Calib(P0=p(0.0), P1=p(-387.5744), P2=p(44.85728), P3=p(-339.5242),
-                 Tr=kitti_calib().Tr)
 
 
 def main() -> None:
@@ -76,7 +62,7 @@ def main() -> None:
     right = cv2.imread(str(args.frame / "image_3" / f"{args.name}.png"))[:, :, ::-1].copy()
     gt = cv2.imread(str(args.frame / "disp_occ_0" / f"{args.name}.png"), cv2.IMREAD_UNCHANGED)
     gt_disp = np.where(gt > 0, gt.astype(np.float32) / 256.0, 0.0).astype(np.float32)
-    calib = kitti2015_calib()
+    calib = nominal_kitti_calib()  # KITTI 2015 uses the same colour pair
     h, w = left.shape[:2]
     seg = default_segmenter() if args.seg_weights is None else Segmenter.load(args.seg_weights)
     labels = seg(left)

@@ -17,7 +17,7 @@ BEV occlusion statistics (share of the convex hull unobserved, ``perception.bev.
 camera view) per preset, writes a preview PNG per sequence and the class distribution chart.
 
     nice -n 10 .venv/bin/python bench/synth.py costs --azimuth-steps 1024 2048
-    nice -n 10 .venv/bin/python bench/synth.py stats --data /tmp/synth_sample --img docs/img
+    nice -n 10 .venv/bin/python bench/synth.py stats --data out/synth_sample --img docs/img
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Top-down colour pictures of a whole world (truth classes), for judging it by eye.
 
-``python -m perception.synth.preview --out /tmp --size 500 --seed 0`` writes
-``/tmp/world_<preset>.png`` for every preset, with a drive drawn in white.
+``python -m perception.synth.preview --out out --size 500 --seed 0`` writes
+``out/world_<preset>.png`` for every preset, with a drive drawn in white.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def world_image(world: World, scale: float = 0.25, poses: np.ndarray | None = No
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", default="/tmp", help="folder for world_<preset>.png")
+    ap.add_argument("--out", default="out", help="folder for world_<preset>.png (default out)")
     ap.add_argument("--size", type=float, default=500.0, help="world side, metres")
     ap.add_argument("--seed", type=int, default=0, help="world seed")
     ap.add_argument("--scale", type=float, default=0.25, help="image pixels per 0.1 m raster pixel")
