@@ -1,6 +1,6 @@
 """Per-stage cost of the camera path without client labels (segmenter -> SGBM -> points ->
 BEV, with or without the open3d geometry stage -> inpaint -> plan), on the shipped stereo
-sample (1242 x 375), through ``service.plan.plan`` with the shipped weights.
+sample (1242 x 375), through ``planning.pipeline.plan`` with the shipped weights.
 
     .venv/bin/python bench/camera_path.py [--runs 7]
 """
@@ -23,7 +23,7 @@ from perception.inpainting.infer import Inpainter  # noqa: E402
 from perception.io import read_calib  # noqa: E402
 from perception.segmentation.segmenter import default_segmenter  # noqa: E402
 from perception.stereo.sgbm import SgbmConfig  # noqa: E402
-from service.plan import Models, PlanQuery, StereoInput, Timer, plan  # noqa: E402
+from planning.pipeline import Models, PlanQuery, StereoInput, Timer, plan  # noqa: E402
 
 SAMPLES = ROOT / "service" / "samples"
 

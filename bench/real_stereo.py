@@ -16,7 +16,7 @@ Measures:
 * obstacle / free agreement with the lidar geometry map (the ground model of
   ``perception.geometry`` on the lidar-disparity cloud) on the cells both observe, for the SGBM
   map with segmenter labels, with and without geometry deciding obstacles;
-* goals on the visible road 20-30 m ahead planned through ``service.plan.plan`` with the
+* goals on the visible road 20-30 m ahead planned through ``planning.pipeline.plan`` with the
   shipped weights, geometry on (auto) and off.
 
     .venv/bin/python bench/real_stereo.py --frame /path/to/KITTI_2015/training --name 000046_10
@@ -34,6 +34,7 @@ import numpy as np
 # bench/service.py would shadow the service package when this runs as a script.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from perception.errors import InputError
 from perception.geometry import OBSTACLE, UNKNOWN, GeometryConfig
 from perception.grid import DEFAULT_GRID as G
 from perception.inpainting.infer import Inpainter
@@ -47,8 +48,7 @@ from perception.pipeline import (
 )
 from perception.segmentation.segmenter import Segmenter, default_segmenter
 from perception.stereo.sgbm import SgbmConfig
-from service.errors import ServiceError
-from service.plan import Models, PlanQuery, StereoInput, Timer, plan
+from planning.pipeline import Models, PlanQuery, StereoInput, Timer, plan
 
 
 def main() -> None:
@@ -109,8 +109,8 @@ def main() -> None:
                 out = plan(StereoInput(left, right, None, calib), PlanQuery(goal=goal), models,
                            G, Timer())
                 row.append(f"{out.status}, {out.length_m:.1f} m" if out.path else out.status)
-            except ServiceError as exc:
-                row.append(f"{exc.status}: {exc.reason[:60]}")
+            except InputError as exc:
+                row.append(f"refused ({exc.field}): {exc.reason[:60]}")
         print(f"| {goal[0]:g}, {goal[1]:g} | {row[0]} | {row[1]} |")
 
 

@@ -8,8 +8,8 @@ from pathlib import Path
 
 from service.cli import CliError
 
-# service.decode.LabelsFormat's values, spelled out so that building the parser does not import
-# the service's decoders (cv2, fastapi); tests/service/test_client_cli.py checks they agree.
+# perception.io.decode.LabelsFormat values, spelled out so that the parser does not import
+# the decoders (cv2, PIL); tests/service/test_client_cli.py checks they agree.
 LABELS_FORMATS: tuple[str, ...] = ("kitti_raw", "cityscapes_train", "kitti_rgb", "cityscapes_rgb")
 
 __all__ = ["register"]

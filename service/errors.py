@@ -3,6 +3,11 @@
 Body: ``{"error": {"status": 422, "field": "scan", "reason": "..."}}``. ``field`` names the
 form field (or query/path parameter) at fault, or is null when no single field is.
 FastAPI's own validation errors and Starlette's HTTP errors (404, 405) are rewritten to it.
+
+The library's domain errors (``perception.errors``) map to statuses here and only here:
+``InputError`` 422, ``UnsupportedInput`` 415, ``ModelUnavailable`` 503, ``DeadlineExceeded``
+504. Any other ``ValueError`` the library raises while serving a request is still about the
+input it was given, so it is a 422 (logged with its traceback), never a 500.
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from perception.errors import DeadlineExceeded, InputError, ModelUnavailable, UnsupportedInput
 
 __all__ = ["ServiceError", "error_response", "install_error_handlers"]
 
@@ -55,6 +62,26 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return error_response(exc.status, exc.field, exc.reason, exc.headers)
+
+    @app.exception_handler(InputError)
+    async def _input_error(_: Request, exc: InputError) -> JSONResponse:
+        status = 415 if isinstance(exc, UnsupportedInput) else 422
+        return error_response(status, exc.field, exc.reason)
+
+    @app.exception_handler(ModelUnavailable)
+    async def _model_unavailable(_: Request, exc: ModelUnavailable) -> JSONResponse:
+        return error_response(503, exc.field, exc.reason)
+
+    @app.exception_handler(DeadlineExceeded)
+    async def _deadline(_: Request, exc: DeadlineExceeded) -> JSONResponse:
+        return error_response(504, None, str(exc))
+
+    @app.exception_handler(ValueError)
+    async def _value_error(_: Request, exc: ValueError) -> JSONResponse:
+        # Not an InputError, yet raised by a library stage on the request's input: a 422 for
+        # the client, and a traceback in the log so the stage learns to say which input.
+        log.warning("a ValueError that is not an InputError reached the service", exc_info=exc)
+        return error_response(422, None, f"invalid input: {exc}")
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:

@@ -22,7 +22,7 @@ from perception.segmentation.segmenter import (
     default_segmenter_weights,
 )
 from perception.stereo.sgbm import SgbmConfig
-from service.plan import Models
+from planning.pipeline import Models
 from service.settings import ServiceSettings
 
 __all__ = ["load_models", "warm_up", "load_inpainter", "load_segmenter", "load_stereo"]

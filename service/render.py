@@ -9,7 +9,7 @@ import numpy as np
 from perception.labels import INPAINT_RGB, NUM_TRAIN, TRAIN_NAMES, TRAIN_RGB, UNKNOWN_RGB
 from perception.render import render_bev
 from planning.belief import CellSource
-from service.plan import PlanOutcome
+from planning.pipeline import PlanOutcome
 
 __all__ = ["render_panel", "encode_png", "obstacle_image", "legend_entries", "SCALE_BAR_M"]
 

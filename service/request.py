@@ -20,6 +20,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from perception.errors import InputError, UnsupportedInput
 from perception.grid import GridSpec
 from perception.io import (
     Calib,
@@ -28,8 +29,7 @@ from perception.io import (
     nominal_kitti_calib,
     validate_calib,
 )
-from perception.labels import looks_like_train_ids, raw_to_train
-from service.decode import (
+from perception.io.decode import (
     MAX_IMAGE_PIXELS,
     LabelsFormat,
     check_image_header,
@@ -41,8 +41,8 @@ from service.decode import (
     decode_scan,
     sniff_image,
 )
-from service.errors import ServiceError
-from service.plan import (
+from perception.labels import looks_like_train_ids, raw_to_train
+from planning.pipeline import (
     BevInput,
     LidarInput,
     Models,
@@ -118,14 +118,13 @@ def input_kind(present: set[str]) -> str:
     if "bev" in present:
         extra = sorted(present - {"bev"})
         if extra:
-            raise ServiceError(422, extra[0], "a 'bev' upload takes no other files")
+            raise InputError(extra[0], "a 'bev' upload takes no other files")
         return "bev"
     if "scan" in present:
         if "right" in present:
-            raise ServiceError(422, "right", "a scan takes 'labels' or 'left', not a stereo pair")
+            raise InputError("right", "a scan takes 'labels' or 'left', not a stereo pair")
         if not present & {"labels", "left"}:
-            raise ServiceError(
-                422,
+            raise InputError(
                 "labels",
                 "a scan needs per-point classes: send 'labels' (.label) or a 'left' image "
                 "to take them from",
@@ -134,15 +133,15 @@ def input_kind(present: set[str]) -> str:
     if "left" in present or "right" in present:
         missing = "right" if "left" in present else "left"
         if missing not in present:
-            raise ServiceError(422, missing, "stereo input needs both 'left' and 'right'")
+            raise InputError(missing, "stereo input needs both 'left' and 'right'")
         return "stereo"
     if present:
         first = sorted(present)[0]
-        raise ServiceError(
-            422, first, f"'{first}' alone is no input: send left+right, scan, or bev"
+        raise InputError(
+            first, f"'{first}' alone is no input: send left+right, scan, or bev"
         )
-    raise ServiceError(
-        422, None, "no input: send 'left'+'right' (stereo), 'scan' (lidar) or 'bev' files"
+    raise InputError(
+        None, "no input: send 'left'+'right' (stereo), 'scan' (lidar) or 'bev' files"
     )
 
 
@@ -173,15 +172,15 @@ def check_media(up: Upload, kind: str) -> None:
     allowed = _allowed_types(up.field, kind)
     if ctype not in allowed:
         expect = ", ".join(sorted(allowed | {"application/octet-stream"}))
-        raise ServiceError(415, up.field, f"content type {ctype!r} is not accepted (use {expect})")
+        raise UnsupportedInput(up.field, f"content type {ctype!r} is not accepted (use {expect})")
 
 
 def parse_include(text: str | None) -> frozenset[str]:
     items = [t.strip() for t in (text or "").split(",") if t.strip()]
     bad = [t for t in items if t not in INCLUDE_CHOICES]
     if bad:
-        raise ServiceError(
-            422, "include", f"unknown layer {bad[0]!r} (choose from {', '.join(INCLUDE_CHOICES)})"
+        raise InputError(
+            "include", f"unknown layer {bad[0]!r} (choose from {', '.join(INCLUDE_CHOICES)})"
         )
     return frozenset(items)
 
@@ -194,8 +193,7 @@ def _calib_of(files: dict[str, Upload], kind: str, notes: list[str]) -> tuple[Ca
     fields = decode_calib_fields(files["calib"].data)
     has_tr = "Tr" in fields
     if not has_tr and kind != "stereo":
-        raise ServiceError(
-            422,
+        raise InputError(
             "calib",
             "no velodyne -> camera transform (Tr, Tr_velo_to_cam, or R and T of "
             "calib_velo_to_cam): a scan needs it to meet the image and the grid",
@@ -204,7 +202,7 @@ def _calib_of(files: dict[str, Upload], kind: str, notes: list[str]) -> tuple[Ca
         calib = calib_from_fields(fields, "calib", default_tr=default_calib().Tr)
         validate_calib(calib, "calib", check_tr=has_tr)
     except ValueError as exc:
-        raise ServiceError(422, "calib", str(exc)) from None
+        raise InputError("calib", str(exc)) from None
     if not has_tr:
         notes.append(
             "calib has no velodyne -> camera transform (Tr): the stereo points were placed in "
@@ -215,8 +213,7 @@ def _calib_of(files: dict[str, Upload], kind: str, notes: list[str]) -> tuple[Ca
 
 def _check_same_size(a: np.ndarray, b: np.ndarray, field_name: str, other: str) -> None:
     if a.shape[:2] != b.shape[:2]:
-        raise ServiceError(
-            422,
+        raise InputError(
             field_name,
             f"{field_name} is {b.shape[1]}x{b.shape[0]} px but {other} is "
             f"{a.shape[1]}x{a.shape[0]} px (must be equal)",
@@ -274,8 +271,7 @@ def decode_input(
             pixel = decode_label_image(data, "labels", job.labels_format, notes)
             _check_same_size(left, pixel, "labels", "left")
         elif left is not None:
-            raise ServiceError(
-                422,
+            raise InputError(
                 "labels",
                 "with a scan and a left image, labels must be a labels image of the left view "
                 "(or leave labels out to segment the image)",

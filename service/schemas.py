@@ -29,7 +29,7 @@ from pydantic import BaseModel, Field
 from perception.grid import GridSpec
 from perception.io import CALIB_KEYS, Calib
 from planning.belief import SOURCE_NAMES, CellSource
-from service.plan import PlanOutcome
+from planning.pipeline import PlanOutcome
 
 __all__ = [
     "OccupancyGrid",

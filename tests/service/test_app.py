@@ -16,8 +16,8 @@ from perception.grid import DEFAULT_GRID
 from perception.io import format_calib_text
 from perception.render import render_bev
 from perception.synth.stereo import StereoConfig, kitti_calib
-from service import app as app_module
 from service.app import create_app
+from service.routes import plan as plan_routes
 from service.settings import ServiceSettings
 from tests.service.conftest import (
     STEREO_DISPARITY,
@@ -495,14 +495,14 @@ def test_unknown_route_and_method_use_the_error_shape(client: TestClient) -> Non
 def test_busy_pool_answers_503_with_retry_after(settings, lidar_files, monkeypatch) -> None:
     gate = threading.Event()
     started = threading.Event()
-    real = app_module.run_job
+    real = plan_routes.run_job
 
     def slow_job(*args):
         started.set()
         gate.wait(10)
         return real(*args)
 
-    monkeypatch.setattr(app_module, "run_job", slow_job)
+    monkeypatch.setattr(plan_routes, "run_job", slow_job)
     one = settings.model_copy(update={"workers": 1, "queue": 0, "retry_after_s": 3})
     with TestClient(create_app(one)) as c:
         wait_ready(c)

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 import service.client as client_mod
+from perception.io.decode import LabelsFormat
 from service.cli import main
 from service.cli_commands import LABELS_FORMATS
 from service.client import ClientConfig, find_frames, run_client
-from service.decode import LabelsFormat
 from service.samples.make_samples import SAMPLES
 
 

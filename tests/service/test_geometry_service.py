@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from perception.errors import InputError
 from perception.grid import DEFAULT_GRID as G
 from perception.io import kitti_image_size
-from service.errors import ServiceError
-from service.plan import LidarInput, Models, PlanQuery, Timer, UnknownMode, plan
+from planning.pipeline import LidarInput, Models, PlanQuery, Timer, UnknownMode, plan
 from service.request import default_calib
 from tests.service.conftest import tiny_scan
 
@@ -37,7 +37,7 @@ def test_ground_labelled_car_is_free_with_geometry(geometry: str) -> None:
     models = Models(segmenter=AllCar(), segmenter_error=None, geometry=geometry)
     query = PlanQuery(goal=(30.0, -3.0), unknown=UnknownMode.FREE)
     if geometry == "off":
-        with pytest.raises(ServiceError) as err:
+        with pytest.raises(InputError) as err:
             plan(_input(), query, models, G, Timer())
         assert err.value.field == "goal" and "observed obstacle (car)" in err.value.reason
         return

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from perception.errors import InputError
+from perception.io.decode import LabelsFormat, decode_label_image
 from perception.labels import CITYSCAPES_RGB, rgb_to_train
-from service import plan as plan_module
+from planning import pipeline as plan_module
+from planning.pipeline import BevInput, Models, PlanQuery, Timer, UnknownMode, plan
 from service.app import InflightLimit, create_app
-from service.decode import LabelsFormat, decode_label_image
-from service.errors import ServiceError
-from service.plan import BevInput, Models, PlanQuery, Timer, UnknownMode, plan
 from service.request import default_calib
 from service.settings import ServiceSettings
 from tests.service.conftest import (
@@ -254,11 +254,11 @@ def test_goal_on_an_observed_obstacle_is_refused_before_inpainting() -> None:
     from perception.grid import DEFAULT_GRID as G
 
     x, y = G.cell_to_xy(np.array(105), np.array(105))
-    with pytest.raises(ServiceError) as err:
+    with pytest.raises(InputError) as err:
         plan(BevInput(classes, np.zeros_like(classes, bool)),
              PlanQuery(goal=(float(x), float(y)), unknown=UnknownMode.INPAINT),
              Models(inpainter=Exploding(), inpainter_error=None), G, Timer())
-    assert err.value.status == 422 and err.value.field == "goal"
+    assert err.value.field == "goal"
     assert "observed obstacle (building)" in err.value.reason
 
 

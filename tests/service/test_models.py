@@ -48,7 +48,7 @@ def test_a_broken_configured_checkpoint_is_an_error(tmp_path) -> None:
 
 def test_warm_up_runs_inpainter_and_segmenter_once() -> None:
     from perception.grid import GridSpec
-    from service.plan import Models
+    from planning.pipeline import Models
 
     calls: list[tuple] = []
     models = Models(

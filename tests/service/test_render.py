@@ -7,8 +7,8 @@ import numpy as np
 from perception.grid import DEFAULT_GRID as G
 from perception.labels import INPAINT_RGB, NUM_TRAIN, TRAIN_RGB, UNKNOWN_RGB
 from planning.belief import CellSource
+from planning.pipeline import BevInput, Models, PlanQuery, Timer, UnknownMode, plan
 from service import render
-from service.plan import BevInput, Models, PlanQuery, Timer, UnknownMode, plan
 from service.render import SCALE_BAR_M, legend_entries, render_panel
 from tests.service.test_trust import BUILDING, WallInpainter, corridor
 

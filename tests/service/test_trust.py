@@ -9,11 +9,11 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from perception.errors import InputError
 from perception.grid import DEFAULT_GRID as G
 from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
 from planning.belief import CellSource, Footprint, TrustConfig
-from service.errors import ServiceError
-from service.plan import DEFAULT_TRUST, BevInput, Models, PlanQuery, Timer, UnknownMode, plan
+from planning.pipeline import DEFAULT_TRUST, BevInput, Models, PlanQuery, Timer, UnknownMode, plan
 from service.render import obstacle_image, render_panel
 from service.schemas import build_response
 
@@ -94,9 +94,9 @@ def test_goal_in_an_imagined_obstacle_is_planned_to_with_a_note() -> None:
 
 def test_lethal_confidence_needs_calibration_then_walls_off() -> None:
     q = PlanQuery(goal=(40.0, 0.0), trust=TrustConfig(lethal_p=0.8))
-    with pytest.raises(ServiceError) as err:
+    with pytest.raises(InputError) as err:
         run(q)
-    assert err.value.status == 422 and err.value.field == "lethal_confidence"
+    assert err.value.field == "lethal_confidence"
     out = run(q, calibrated=True)
     assert out.path is None and out.status == "no_path"  # the user asked for walls
     assert (obstacle_image(out)[out.occupied & (out.source == CellSource.IMAGINED_OBSTACLE)]
@@ -109,9 +109,9 @@ def test_observed_obstacles_still_refuse_and_errors_use_ros_cells() -> None:
     r, c = G.xy_to_cell(np.array(10.0), np.array(-2.0))
     classes[int(r), int(c)] = BUILDING
     models = Models(inpainter=WallInpainter(), inpainter_error=None)
-    with pytest.raises(ServiceError) as err:
+    with pytest.raises(InputError) as err:
         plan(BevInput(classes, inp.mask), PlanQuery(goal=(10.0, -2.0)), models, G, Timer())
-    assert err.value.status == 422 and err.value.field == "goal"
+    assert err.value.field == "goal"
     ros_row = int(np.floor((-2.0 - G.y_min) / G.resolution))
     assert f"cell ({ros_row}, {int(c)})" in err.value.reason and "observed" in err.value.reason
 

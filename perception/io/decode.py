@@ -1,8 +1,10 @@
-"""Uploaded bytes -> validated arrays. Every failure is a ``ServiceError`` naming the field.
+"""File bytes (as uploaded, read from disk or taken from a message) -> validated arrays.
 
-Status codes: 415 for a recognisable but unsupported format (a GIF where a PNG/JPEG belongs),
-422 for content that is the right kind but broken (an undecodable PNG, a .bin whose size is not
-a multiple of 16 bytes, NaN points, a label count that does not match the scan).
+Every failure is a ``perception.errors.InputError`` naming the input (``field``):
+``UnsupportedInput`` for a recognisable but unsupported format (a GIF where a PNG/JPEG
+belongs; the service answers 415), a plain ``InputError`` for content that is the right kind
+but broken (an undecodable PNG, a .bin whose size is not a multiple of 16 bytes, NaN points, a
+label count that does not match the scan; 422).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
+from perception.errors import InputError, UnsupportedInput
 from perception.grid import GridSpec
 from perception.io import Calib, calib_from_fields, parse_calib_fields, validate_calib
 from perception.labels import (
@@ -28,7 +31,6 @@ from perception.labels import (
     raw_to_train,
 )
 from perception.render import decode_bev
-from service.errors import ServiceError
 
 __all__ = [
     "LabelsFormat",
@@ -108,25 +110,25 @@ def image_dimensions(data: bytes, kind: str) -> tuple[int, int] | None:
 def check_image_header(
     data: bytes, field: str, max_pixels: int = MAX_IMAGE_PIXELS
 ) -> tuple[int, int]:
-    """(width, height) of a PNG/JPEG upload from its header, or a ServiceError naming
+    """(width, height) of a PNG/JPEG upload from its header, or an InputError naming
     ``field``: 415 for another format, 422 for no readable header, a side under
     ``MIN_IMAGE_SIDE`` or more than ``max_pixels`` pixels. Nothing is decoded."""
     kind = sniff_image(data)
     if kind is not None and kind not in _SUPPORTED_IMAGES:
-        raise ServiceError(415, field, f"{kind.upper()} is not supported: send a PNG or JPEG")
+        raise UnsupportedInput(field, f"{kind.upper()} is not supported: send a PNG or JPEG")
     if kind is None:
-        raise ServiceError(422, field, "not a PNG or JPEG image (unrecognised leading bytes)")
+        raise InputError(field, "not a PNG or JPEG image (unrecognised leading bytes)")
     dims = image_dimensions(data, kind)
     if dims is None:
-        raise ServiceError(422, field, f"the {kind.upper()} header cannot be read (corrupt?)")
+        raise InputError(field, f"the {kind.upper()} header cannot be read (corrupt?)")
     w, h = dims
     if min(w, h) < MIN_IMAGE_SIDE:
-        raise ServiceError(
-            422, field, f"image is {w}x{h} px; images need at least {MIN_IMAGE_SIDE} px a side"
+        raise InputError(
+            field, f"image is {w}x{h} px; images need at least {MIN_IMAGE_SIDE} px a side"
         )
     if w * h > max_pixels:
-        raise ServiceError(
-            422, field, f"image is {w}x{h} px, over the {max_pixels / 1e6:g} Mpx limit"
+        raise InputError(
+            field, f"image is {w}x{h} px, over the {max_pixels / 1e6:g} Mpx limit"
         )
     return w, h
 
@@ -136,7 +138,7 @@ def _imdecode(data: bytes, field: str, flags: int) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None or img.size == 0:
         kind = sniff_image(data) or "image"
-        raise ServiceError(422, field, f"could not decode the {kind.upper()} image (corrupt?)")
+        raise InputError(field, f"could not decode the {kind.upper()} image (corrupt?)")
     return img
 
 
@@ -194,8 +196,7 @@ def decode_label_image(
     )
     if fmt in (LabelsFormat.KITTI_RAW, LabelsFormat.CITYSCAPES_TRAIN):
         if not grey:
-            raise ServiceError(
-                422,
+            raise InputError(
                 field,
                 f"labels_format={fmt.value} needs a single-channel id image, got a colour image "
                 "(use labels_format=kitti_rgb or cityscapes_rgb)",
@@ -212,7 +213,7 @@ def decode_label_image(
             return raw_to_train(ids.astype(np.uint32))
         return cityscapes_to_train(ids)
     if img.dtype != np.uint8:
-        raise ServiceError(422, field, "a colour labels image must be 8-bit")
+        raise InputError(field, "a colour labels image must be 8-bit")
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     rgb = np.ascontiguousarray(img[..., :3][..., ::-1])
@@ -224,16 +225,15 @@ def decode_label_image(
 def decode_scan(data: bytes, field: str = "scan") -> np.ndarray:
     """KITTI .bin bytes (float32 x, y, z, remission) -> (N, 4) float32, checked finite."""
     if len(data) == 0:
-        raise ServiceError(422, field, "empty scan (0 bytes)")
+        raise InputError(field, "empty scan (0 bytes)")
     if len(data) % 16:
-        raise ServiceError(
-            422, field, f"{len(data)} bytes is not a multiple of 16 (4 float32 per point)"
+        raise InputError(
+            field, f"{len(data)} bytes is not a multiple of 16 (4 float32 per point)"
         )
     pts = np.frombuffer(data, dtype="<f4").reshape(-1, 4).astype(np.float32)
     bad = ~np.isfinite(pts).all(axis=1)
     if bad.any():
-        raise ServiceError(
-            422,
+        raise InputError(
             field,
             f"{int(bad.sum())} of {len(pts)} points contain NaN or inf "
             f"(first at point {int(np.flatnonzero(bad)[0])})",
@@ -244,11 +244,11 @@ def decode_scan(data: bytes, field: str = "scan") -> np.ndarray:
 def decode_point_labels(data: bytes, n_points: int, field: str = "labels") -> np.ndarray:
     """SemanticKITTI .label bytes (uint32 per point) -> (N,) uint32; N must match the scan."""
     if len(data) % 4:
-        raise ServiceError(422, field, f"{len(data)} bytes is not a multiple of 4 (uint32 labels)")
+        raise InputError(field, f"{len(data)} bytes is not a multiple of 4 (uint32 labels)")
     labels = np.frombuffer(data, dtype="<u4").astype(np.uint32)
     if len(labels) != n_points:
-        raise ServiceError(
-            422, field, f"{len(labels)} labels for a scan of {n_points} points (must be equal)"
+        raise InputError(
+            field, f"{len(labels)} labels for a scan of {n_points} points (must be equal)"
         )
     return labels
 
@@ -259,11 +259,11 @@ def decode_calib_fields(data: bytes, field: str = "calib") -> dict[str, np.ndarr
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
-        raise ServiceError(422, field, "not UTF-8 text (expected a KITTI calib.txt)") from None
+        raise InputError(field, "not UTF-8 text (expected a KITTI calib.txt)") from None
     try:
         return parse_calib_fields(text, source=field)
     except ValueError as exc:
-        raise ServiceError(422, field, str(exc)) from None
+        raise InputError(field, str(exc)) from None
 
 
 def decode_calib(data: bytes, field: str = "calib") -> Calib:
@@ -273,16 +273,17 @@ def decode_calib(data: bytes, field: str = "calib") -> Calib:
         calib = calib_from_fields(fields, field)
         validate_calib(calib, field)
     except ValueError as exc:
-        raise ServiceError(422, field, str(exc)) from None
+        raise InputError(field, str(exc)) from None
     return calib
 
 
-def decode_bev_image(data: bytes, grid: GridSpec, field: str = "bev") -> tuple[np.ndarray, np.ndarray]:
+def decode_bev_image(
+    data: bytes, grid: GridSpec, field: str = "bev"
+) -> tuple[np.ndarray, np.ndarray]:
     """A BEV colour PNG in the method's convention -> (train ids (H, W) uint8, mask (H, W) bool)."""
     img = _imdecode(data, field, cv2.IMREAD_COLOR)
     if img.shape[:2] != grid.shape:
-        raise ServiceError(
-            422,
+        raise InputError(
             field,
             f"BEV image is {img.shape[1]}x{img.shape[0]} px, the grid is "
             f"{grid.cols}x{grid.rows} ({grid.resolution} m cells)",
@@ -294,11 +295,11 @@ def parse_xy(text: str, field: str) -> tuple[float, float]:
     """'x,y' in metres -> (x, y) floats, both finite."""
     parts = text.replace(" ", "").split(",")
     if len(parts) != 2:
-        raise ServiceError(422, field, f"expected 'x,y' in metres, got {text[:40]!r}")
+        raise InputError(field, f"expected 'x,y' in metres, got {text[:40]!r}")
     try:
         x, y = float(parts[0]), float(parts[1])
     except ValueError:
-        raise ServiceError(422, field, f"expected two numbers 'x,y', got {text[:40]!r}") from None
+        raise InputError(field, f"expected two numbers 'x,y', got {text[:40]!r}") from None
     if not (math.isfinite(x) and math.isfinite(y)):
-        raise ServiceError(422, field, f"coordinates must be finite, got {text[:40]!r}")
+        raise InputError(field, f"coordinates must be finite, got {text[:40]!r}")
     return x, y

@@ -1,9 +1,11 @@
-"""The service's pipeline glue: decoded sensor input -> semantic BEV -> completed BEV -> path.
+"""Decoded sensor input -> semantic BEV -> completed BEV -> path: the one pipeline that the HTTP
+service, the CLI, the batch tools and the ROS node all call.
 
 Every stage is a library call (the shared stages of ``perception.pipeline``, the inpainter,
 ``planning.belief``, ``planning.astar``); this module only wires them together, times them, and
-turns planning problems a client caused (start outside the grid, goal inside a wall) into
-``ServiceError``.
+turns planning problems the caller caused (start outside the grid, goal inside a wall) into
+``perception.errors.InputError``; a model the input needs but that is not loaded is
+``ModelUnavailable``; a passed deadline is ``DeadlineExceeded``. Nothing here knows HTTP.
 
 The unknown policies, as the planner sees cells without an observation:
 
@@ -33,8 +35,9 @@ from typing import Any
 
 import numpy as np
 
+from perception.errors import DeadlineExceeded, InputError, ModelUnavailable
 from perception.geometry import GeometryConfig
-from perception.grid import GridSpec
+from perception.grid import DEFAULT_GRID, GridSpec
 from perception.io import Calib
 from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
 from perception.pipeline import (
@@ -60,7 +63,6 @@ from planning.belief import (
     observed_obstacles,
     trust_costs,
 )
-from service.errors import ServiceError
 
 __all__ = [
     "DEFAULT_TRUST",
@@ -156,10 +158,6 @@ class Models:
     geometry: str = "auto"  # "auto" (with segmenter labels), "on" or "off"
 
 
-class DeadlineExceeded(Exception):
-    """The request's deadline passed before a stage could start (the app answers 504)."""
-
-
 class Timer:
     """Wall-clock milliseconds per named stage (``with timer("bev"): ...``).
 
@@ -232,8 +230,7 @@ class PlanOutcome:
 
 def _segment(models: Models, rgb: np.ndarray, field_name: str, timer: Timer) -> np.ndarray:
     if models.segmenter is None:
-        raise ServiceError(
-            422,
+        raise InputError(
             "labels",
             f"no segmentation model is loaded ({models.segmenter_error}): send per-pixel "
             f"labels for the '{field_name}' image",
@@ -292,8 +289,8 @@ def build_bev(
                        _use_geometry(models, segmented), timer, notes)
     # Stereo: disparity -> labelled points in the velodyne frame -> BEV.
     if models.stereo is None:
-        raise ServiceError(
-            503, "left", f"stereo matching is not available in this build ({models.stereo_error})"
+        raise ModelUnavailable(
+            "left", f"stereo matching is not available in this build ({models.stereo_error})"
         )
     segmented = inp.pixel_train is None
     pixel = inp.pixel_train if not segmented else _segment(models, inp.left, "left", timer)
@@ -315,8 +312,7 @@ def _cell_of(
 ) -> tuple[int, int]:
     r, c = grid.xy_to_cell(np.array(xy[0]), np.array(xy[1]))
     if not bool(grid.contains(r, c)):
-        raise ServiceError(
-            422,
+        raise InputError(
             field_name,
             f"({xy[0]:g}, {xy[1]:g}) m lies outside the grid (x in [{grid.x_min:g}, "
             f"{grid.x_max:g}), y in [{grid.y_min:g}, {grid.y_max:g}) m, velodyne frame)",
@@ -365,7 +361,7 @@ def _endpoint(
         what = "unknown space, which unknown=occupied treats as an obstacle"
     else:
         what = "the robot's inflated footprint around an observed obstacle (robot_radius)"
-    raise ServiceError(422, name, f"{where} lies in {what}")
+    raise InputError(name, f"{where} lies in {what}")
 
 
 def path_length_m(path: list[tuple[int, int]], resolution: float) -> float:
@@ -407,19 +403,22 @@ def plan(
     inp: SensorInput,
     query: PlanQuery,
     models: Models,
-    grid: GridSpec,
-    timer: Timer,
+    grid: GridSpec = DEFAULT_GRID,
+    timer: Timer | None = None,
     notes: list[str] | None = None,
 ) -> PlanOutcome:
-    """Run the pipeline on one decoded input. Raises ``ServiceError`` for client problems;
-    ``notes`` (about the input) are carried into the outcome."""
+    """Run the pipeline on one decoded input (``timer`` times the stages and carries the
+    deadline; a fresh one without a deadline by default). Raises ``InputError`` for input
+    problems, ``ModelUnavailable`` when a needed model is not loaded, ``DeadlineExceeded``
+    when ``timer``'s deadline passes; ``notes`` (about the input) are carried into the
+    outcome."""
+    timer = timer if timer is not None else Timer()
     # Check the endpoints before any heavy stage: a goal outside the map fails fast.
     goal_cell = _cell_of(grid, query.goal, "goal")
     start_xy = query.start if query.start is not None else (0.0, 0.0)
     start_cell = _cell_of(grid, start_xy, "start")
     if query.unknown is UnknownMode.INPAINT and models.inpainter is None:
-        raise ServiceError(
-            503,
+        raise ModelUnavailable(
             "unknown",
             f"the inpainting model is not loaded ({models.inpainter_error}); "
             "use unknown=free or unknown=occupied",
@@ -429,8 +428,7 @@ def plan(
     if inpaint and query.trust.lethal_p is not None and getattr(
         models.inpainter, "calibration", None
     ) is None:
-        raise ServiceError(
-            422,
+        raise InputError(
             "lethal_confidence",
             "the loaded inpainting model has no calibrated probabilities (run 'imagine "
             "calibrate'), so a confidence threshold would mean nothing; leave it out",
@@ -444,8 +442,7 @@ def plan(
     seen_obstacle = observed_obstacles(input_classes)
     for name, cell, xy in (("start", start_cell, start_xy), ("goal", goal_cell, query.goal)):
         if seen_obstacle[cell] and not (name == "start" and query.start is None):
-            raise ServiceError(
-                422, name, f"{_where(xy, cell, grid)} lies in an observed obstacle "
+            raise InputError(name, f"{_where(xy, cell, grid)} lies in an observed obstacle "
                 f"({TRAIN_NAMES[int(input_classes[cell])]})"
             )
     model_info: tuple[str, str] | None = None

@@ -1,0 +1,1 @@
+"""The service's routers: ``ops`` (health, readiness, version) and ``plan`` (``POST /plan``)."""

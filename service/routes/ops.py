@@ -1,0 +1,58 @@
+"""``/healthz``, ``/readyz`` and ``/version``: what an orchestrator and an operator ask."""
+
+from __future__ import annotations
+
+import platform
+from importlib import metadata
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import JSONResponse
+
+from service.runtime import Runtime, get_runtime, package_version
+from service.schemas import HealthResponse, ReadyResponse, VersionResponse
+
+__all__ = ["router", "API_VERSION"]
+
+API_VERSION = "1"
+
+router = APIRouter(tags=["ops"])
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+@router.get("/healthz", response_model=HealthResponse)
+async def healthz() -> HealthResponse:
+    """The process is alive (models may still be loading)."""
+    return HealthResponse()
+
+
+@router.get(
+    "/readyz",
+    response_model=ReadyResponse,
+    responses={503: {"model": ReadyResponse, "description": "Loading or failed."}},
+)
+async def readyz(runtime: RuntimeDep) -> JSONResponse:
+    """200 once the models are loaded and warm; 503 (with the reason) until then."""
+    if runtime.ready.is_set():
+        body = ReadyResponse(status="ready", models=runtime.model_status())
+        return JSONResponse(body.model_dump(), status_code=200)
+    status = "failed" if runtime.failure else "loading"
+    body = ReadyResponse(status=status, reason=runtime.failure or "models are loading")
+    return JSONResponse(body.model_dump(), status_code=503)
+
+
+@router.get("/version", response_model=VersionResponse)
+async def version(runtime: RuntimeDep) -> VersionResponse:
+    """Package, API and model versions."""
+    try:
+        torch_version = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch_version = "absent"
+    return VersionResponse(
+        service="planning-by-imagining",
+        version=package_version(),
+        api=API_VERSION,
+        python=platform.python_version(),
+        torch=torch_version,
+        models=runtime.model_status(),
+    )
