@@ -33,13 +33,8 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from perception.atomic import atomic_write_text
-from perception.inpainting.checkpoint import (
-    load_export,
-    read_checkpoint,
-    save_export,
-    torch_save_atomic,
-    widen_inputs,
-)
+from perception.checkpoint import read_checkpoint, torch_save_atomic
+from perception.inpainting.checkpoint import load_export, save_export, widen_inputs
 from perception.inpainting.config import NUM_CLASSES, InpaintConfig
 from perception.inpainting.data import (
     EpochBatchSampler,
@@ -232,6 +227,230 @@ def _names(data: str | Path | Sequence[str | Path]) -> str:
     return str(data) if isinstance(data, (str, Path)) else " ".join(map(str, data))
 
 
+@dataclass
+class _Nets:
+    """The networks and optimisers of one run (critics only with ``cfg.adversarial``)."""
+
+    model: InpaintNet
+    opt: torch.optim.Optimizer
+    critics: torch.nn.ModuleDict | None = None
+    opt_d: torch.optim.Optimizer | None = None
+
+
+@dataclass
+class _Progress:
+    """Where a run stands: what a training checkpoint stores besides the networks."""
+
+    weights: torch.Tensor  # (NUM_CLASSES,) class weights of the loss, fixed per run
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    step: int = 0
+    sums: dict[str, float] = field(default_factory=dict)
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    best: float = -1.0
+    seconds: float = 0.0
+
+
+def _device(run: RunOptions) -> torch.device:
+    device = torch.device(run.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available")
+    if run.threads is not None:
+        torch.set_num_threads(int(run.threads))
+    return device
+
+
+def _open_run(
+    ckpt_path: Path, cfg: TrainConfig, resume: bool
+) -> tuple[TrainConfig, dict[str, Any] | None, torch.nn.Module | None]:
+    """-> (the run's configuration, its training state when resuming, the ``--init`` network).
+
+    Resuming takes the stored configuration (but ``epochs``); ``cfg.init`` takes the network's
+    architecture from that file, keeping this run's pooling rule and allowing added prior
+    channels (zero-initialised: see ``widen_inputs``)."""
+    if resume:
+        state = read_checkpoint(ckpt_path)
+        if state.get("format") != TRAIN_FORMAT:
+            raise ValueError(f"{ckpt_path}: not a training checkpoint")
+        return replace(TrainConfig.from_dict(state["train_config"]), epochs=cfg.epochs), state, None
+    if ckpt_path.exists():
+        raise ValueError(f"{ckpt_path} exists: pass --resume to continue, or choose a new --out")
+    if cfg.init is None:
+        return cfg, None, None
+    init_model, init_config, _ = load_export(cfg.init)
+    prior = init_config.prior or cfg.model.prior
+    model_cfg = replace(init_config, pool=cfg.model.pool, prior=prior)
+    return replace(cfg, model=model_cfg), None, init_model
+
+
+def _build_nets(
+    cfg: TrainConfig, init_model: torch.nn.Module | None, device: torch.device, bf16: bool
+) -> _Nets:
+    torch.manual_seed(cfg.seed)
+    model = InpaintNet(cfg.model)
+    if init_model is not None:
+        try:
+            model.load_state_dict(widen_inputs(init_model.state_dict(), model.state_dict()))
+        except ValueError as exc:
+            raise ValueError(f"--init {cfg.init}: {exc}") from exc
+    model = model.to(device)
+    if bf16:
+        model = model.to(memory_format=torch.channels_last)
+    betas = (0.5, 0.9) if cfg.adversarial else (0.9, 0.999)
+    nets = _Nets(model, torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=betas))
+    if cfg.adversarial:
+        nets.critics = torch.nn.ModuleDict(
+            {"global": Critic(NUM_CLASSES + 1, cfg.critic_width),
+             "local": Critic(NUM_CLASSES + 1, cfg.critic_width)}
+        ).to(device)
+        nets.opt_d = torch.optim.Adam(
+            nets.critics.parameters(), lr=cfg.critic_lr, betas=(0.5, 0.9)
+        )
+    return nets
+
+
+def _fresh_progress(
+    cfg: TrainConfig, train_files: list[Path], factor: int, progress: bool
+) -> _Progress:
+    counts = class_counts(train_files, factor, cfg.target, progress=progress, pool=cfg.model.pool)
+    weights = class_weights(
+        counts, "median_freq" if cfg.weighting == "median_freq" else "inv_sqrt",
+        clip=(0.1, cfg.weight_clip),
+    )
+    return _Progress(weights=torch.from_numpy(weights))
+
+
+def _restore(state: dict[str, Any], nets: _Nets, device: torch.device) -> _Progress:
+    """Load a training checkpoint into ``nets`` (and the RNG) -> where the run stood."""
+    nets.model.load_state_dict(state["model"])
+    nets.opt.load_state_dict(state["optimizer"])
+    if nets.critics is not None and nets.opt_d is not None:
+        nets.critics.load_state_dict(state["critics"])
+        nets.opt_d.load_state_dict(state["critic_optimizer"])
+    torch.set_rng_state(state["rng_torch"])
+    if device.type == "cuda" and "rng_cuda" in state:
+        torch.cuda.set_rng_state(state["rng_cuda"])
+    return _Progress(
+        weights=state["class_weights"].float(),
+        epoch=int(state["epoch"]),
+        batch_in_epoch=int(state["batch"]),
+        step=int(state["step"]),
+        sums={k: float(v) for k, v in state["sums"].items()},
+        rows=[dict(r) for r in state["rows"]],
+        best=float(state["best_miou"]),
+        seconds=float(state["seconds"]),
+    )
+
+
+def _save_state(
+    path: Path, cfg: TrainConfig, meta: dict[str, Any], nets: _Nets, p: _Progress,
+    seconds: float, device: torch.device,
+) -> None:
+    ck: dict[str, Any] = {
+        "format": TRAIN_FORMAT,
+        "config": cfg.model.to_dict(),
+        "train_config": cfg.to_dict(),
+        "meta": meta,
+        "model": nets.model.state_dict(),
+        "optimizer": nets.opt.state_dict(),
+        "class_weights": p.weights,
+        "epoch": p.epoch,
+        "batch": p.batch_in_epoch,
+        "step": p.step,
+        "sums": dict(p.sums),
+        "rows": p.rows,
+        "best_miou": p.best,
+        "seconds": seconds,
+        "rng_torch": torch.get_rng_state(),
+    }
+    if nets.critics is not None and nets.opt_d is not None:
+        ck["critics"] = nets.critics.state_dict()
+        ck["critic_optimizer"] = nets.opt_d.state_dict()
+    if device.type == "cuda":
+        ck["rng_cuda"] = torch.cuda.get_rng_state()
+    torch_save_atomic(ck, path)
+
+
+def _adversarial_step(
+    nets: _Nets, cfg: TrainConfig, refined: torch.Tensor, c: torch.Tensor, m: torch.Tensor,
+    t: torch.Tensor,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One WGAN-GP critic update on global and local (hole-centred) crops -> (the generator's
+    adversarial loss, its logged terms)."""
+    assert nets.critics is not None and nets.opt_d is not None
+    critics = nets.critics
+    hole = m & (c == 0)
+    real, fake = critic_pair(refined, c, m, t)
+    size = real.shape[-1] // 2
+    real_l, fake_l = local_crops(real, hole, size), local_crops(fake, hole, size)
+    d_loss = (
+        critics["global"](fake.detach()).mean() - critics["global"](real).mean()
+        + critics["local"](fake_l.detach()).mean() - critics["local"](real_l).mean()
+        + cfg.gp_weight * gradient_penalty(critics["global"], real, fake.detach())
+        + cfg.gp_weight * gradient_penalty(critics["local"], real_l, fake_l.detach())
+    )
+    nets.opt_d.zero_grad(set_to_none=True)
+    d_loss.backward()
+    nets.opt_d.step()
+    critics.requires_grad_(False)
+    g_adv = -(critics["global"](fake).mean() + critics["local"](fake_l).mean())
+    critics.requires_grad_(True)
+    return g_adv, {"critic": d_loss.detach(), "adv_g": g_adv.detach()}
+
+
+def _train_step(
+    nets: _Nets, cfg: TrainConfig, batch: dict[str, torch.Tensor], weights: torch.Tensor,
+    lr: float, device: torch.device, bf16: bool,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """One optimiser step on a batch (classes, mask, target (B, H, W)) -> (the loss terms as
+    logged, ``total`` without the adversarial part; the loss that was minimised)."""
+    c = batch["classes"].to(device, non_blocking=True)
+    m = batch["mask"].to(device, non_blocking=True)
+    t = batch["target"].to(device, non_blocking=True)
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+        outp = nets.model(c, m)
+    outp = type(outp)(outp.coarse.float(), outp.refined.float())
+    terms = inpaint_losses(outp, c, m, t, weights, cfg.known_weight, cfg.obstacle_weight)
+    total = terms["total"]
+    if cfg.adversarial:
+        g_adv, adv_terms = _adversarial_step(nets, cfg, outp.refined, c, m, t)
+        total = total + cfg.adv_weight * g_adv
+        terms.update(adv_terms)
+    for group in nets.opt.param_groups:
+        group["lr"] = lr
+    nets.opt.zero_grad(set_to_none=True)
+    total.backward()
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(nets.model.parameters(), cfg.grad_clip)
+    nets.opt.step()
+    return terms, total
+
+
+def _epoch_row(p: _Progress, seconds: float, val: tuple[float, float], val_pairs: int) -> dict:
+    """The log row of the epoch that just ended (mean loss terms, validation scores)."""
+    sums = p.sums
+    n = max(sums.get("n", 0.0), 1.0)
+
+    def mean(key: str) -> float | None:
+        return _fmt(sums[key] / n) if key in sums else None
+
+    return {
+        "epoch": p.epoch + 1,
+        "step": p.step,
+        "seconds": round(seconds, 1),
+        "loss_total": _fmt(sums.get("total", 0.0) / n),
+        "loss_coarse": _fmt(sums.get("coarse", 0.0) / n),
+        "loss_refined": _fmt(sums.get("refined", 0.0) / n),
+        "loss_known": mean("known"),
+        "loss_obstacle": mean("obstacle"),
+        "critic": mean("critic"),
+        "adv_g": mean("adv_g"),
+        "val_miou": _fmt(val[0]),
+        "val_obstacle_iou": _fmt(val[1]),
+        "val_pairs": val_pairs,
+    }
+
+
 def train(
     data: str | Path | Sequence[str | Path],
     out: str | Path,
@@ -244,33 +463,13 @@ def train(
     ``cfg`` is ignored on resume except ``epochs`` (the run's stored configuration is used).
     ``cfg.init`` starts a new run from another run's weights (fine-tuning on new data): the
     network's configuration is taken from that file, optimiser and class weights start fresh.
+    Checkpoints (``out/checkpoint.pt``) every ``run.checkpoint_minutes`` and at the end; the
+    best validation epoch is exported as ``out/inpaint.pt``; ``out/log.csv`` per epoch.
     """
     out = Path(out)
     ckpt_path = out / "checkpoint.pt"
-    device = torch.device(run.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA device is available")
-    if run.threads is not None:
-        torch.set_num_threads(int(run.threads))
-    state: dict[str, Any] | None = None
-    if resume:
-        state = read_checkpoint(ckpt_path)
-        if state.get("format") != TRAIN_FORMAT:
-            raise ValueError(f"{ckpt_path}: not a training checkpoint")
-        cfg = replace(TrainConfig.from_dict(state["train_config"]), epochs=cfg.epochs)
-    elif ckpt_path.exists():
-        raise ValueError(f"{ckpt_path} exists: pass --resume to continue, or choose a new --out")
-    init_model: torch.nn.Module | None = None
-    if state is None and cfg.init is not None:
-        init_model, init_config, _ = load_export(cfg.init)
-        # the architecture comes from the file; the pooling rule is a data choice of this run,
-        # and the prior channels may be added (zero-initialised: see widen_inputs)
-        cfg = replace(
-            cfg,
-            model=replace(
-                init_config, pool=cfg.model.pool, prior=init_config.prior or cfg.model.prior
-            ),
-        )
+    device = _device(run)
+    cfg, state, init_model = _open_run(ckpt_path, cfg, resume)
 
     train_files, val_files = split_pairs(data, cfg.val_sequences)
     if not train_files:
@@ -282,60 +481,12 @@ def train(
     resolution = _resolution(train_files)
     val_files = _val_subset(val_files, cfg.val_max)
 
-    torch.manual_seed(cfg.seed)
-    model = InpaintNet(cfg.model)
-    if init_model is not None:
-        try:
-            model.load_state_dict(widen_inputs(init_model.state_dict(), model.state_dict()))
-        except ValueError as exc:
-            raise ValueError(f"--init {cfg.init}: {exc}") from exc
-    model = model.to(device)
-    if run.bf16:
-        model = model.to(memory_format=torch.channels_last)
-    adv = cfg.adversarial
-    betas = (0.5, 0.9) if adv else (0.9, 0.999)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=betas)
-    critics: torch.nn.ModuleDict | None = None
-    opt_d: torch.optim.Optimizer | None = None
-    if adv:
-        critics = torch.nn.ModuleDict(
-            {"global": Critic(NUM_CLASSES + 1, cfg.critic_width),
-             "local": Critic(NUM_CLASSES + 1, cfg.critic_width)}
-        ).to(device)
-        opt_d = torch.optim.Adam(critics.parameters(), lr=cfg.critic_lr, betas=(0.5, 0.9))
-
+    nets = _build_nets(cfg, init_model, device, run.bf16)
     if state is None:
-        counts = class_counts(
-            train_files, factor, cfg.target, progress=run.progress, pool=cfg.model.pool
-        )
-        weights_np = class_weights(
-            counts, "median_freq" if cfg.weighting == "median_freq" else "inv_sqrt",
-            clip=(0.1, cfg.weight_clip),
-        )
-        weights = torch.from_numpy(weights_np)
-        epoch, batch_in_epoch, step = 0, 0, 0
-        sums: dict[str, float] = {}
-        rows: list[dict[str, Any]] = []
-        best = -1.0
-        seconds = 0.0
+        p = _fresh_progress(cfg, train_files, factor, run.progress)
     else:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        if adv:
-            assert critics is not None and opt_d is not None
-            critics.load_state_dict(state["critics"])
-            opt_d.load_state_dict(state["critic_optimizer"])
-        weights = state["class_weights"].float()
-        epoch, batch_in_epoch, step = int(state["epoch"]), int(state["batch"]), int(state["step"])
-        sums = {k: float(v) for k, v in state["sums"].items()}
-        rows = [dict(r) for r in state["rows"]]
-        best = float(state["best_miou"])
-        seconds = float(state["seconds"])
-        torch.set_rng_state(state["rng_torch"])
-        if device.type == "cuda" and "rng_cuda" in state:
-            torch.cuda.set_rng_state(state["rng_cuda"])
-    weights_dev = weights.to(device)
-
+        p = _restore(state, nets, device)
+    weights_dev = p.weights.to(device)
     meta = {
         "name": "deepfill-v1-semantic",
         "pool_factor": factor,
@@ -344,36 +495,10 @@ def train(
         "target": cfg.target,
         "train_pairs": len(train_files),
         "seed": cfg.seed,
-        "class_weights": [float(w) for w in weights],
+        "class_weights": [float(w) for w in p.weights],
         "select": cfg.select,
         "init": cfg.init,
     }
-
-    def save_state() -> None:
-        ck = {
-            "format": TRAIN_FORMAT,
-            "config": cfg.model.to_dict(),
-            "train_config": cfg.to_dict(),
-            "meta": meta,
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "class_weights": weights,
-            "epoch": epoch,
-            "batch": batch_in_epoch,
-            "step": step,
-            "sums": dict(sums),
-            "rows": rows,
-            "best_miou": best,
-            "seconds": seconds + (time.monotonic() - t_start),
-            "rng_torch": torch.get_rng_state(),
-        }
-        if adv:
-            assert critics is not None and opt_d is not None
-            ck["critics"] = critics.state_dict()
-            ck["critic_optimizer"] = opt_d.state_dict()
-        if device.type == "cuda":
-            ck["rng_cuda"] = torch.cuda.get_rng_state()
-        torch_save_atomic(ck, ckpt_path)
 
     train_set = PairDataset(
         train_files, factor, cfg.target, True, cfg.seed, cfg.masks, cfg.model.pool
@@ -381,114 +506,69 @@ def train(
     val_set = PairDataset(val_files, factor, cfg.target, augment=False, pool=cfg.model.pool)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
+
+    def elapsed() -> float:
+        return p.seconds + (time.monotonic() - t_start)
+
+    def save() -> None:
+        _save_state(ckpt_path, cfg, meta, nets, p, elapsed(), device)
+
     last_save = t_start
-    model.train()
-    stopped = run.max_steps is not None and step >= run.max_steps
+    nets.model.train()
+    stopped = run.max_steps is not None and p.step >= run.max_steps
     n_batches = -(-len(train_set) // cfg.batch)
-    while epoch < cfg.epochs and not stopped:
-        sampler = EpochBatchSampler(len(train_set), cfg.batch, cfg.seed, epoch, batch_in_epoch)
+    while p.epoch < cfg.epochs and not stopped:
+        sampler = EpochBatchSampler(len(train_set), cfg.batch, cfg.seed, p.epoch, p.batch_in_epoch)
         loader = DataLoader(
             train_set,
             batch_sampler=sampler,
             num_workers=run.workers,
-            generator=torch.Generator().manual_seed(cfg.seed * 1000 + epoch),
+            generator=torch.Generator().manual_seed(cfg.seed * 1000 + p.epoch),
             pin_memory=device.type == "cuda",
         )
         bar = tqdm(
-            loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not run.progress,
-            initial=batch_in_epoch, total=batch_in_epoch + len(sampler), leave=False,
+            loader, desc=f"epoch {p.epoch + 1}/{cfg.epochs}", disable=not run.progress,
+            initial=p.batch_in_epoch, total=p.batch_in_epoch + len(sampler), leave=False,
         )
         for b in bar:
-            c = b["classes"].to(device, non_blocking=True)
-            m = b["mask"].to(device, non_blocking=True)
-            t = b["target"].to(device, non_blocking=True)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=run.bf16):
-                outp = model(c, m)
-            outp = type(outp)(outp.coarse.float(), outp.refined.float())
-            terms = inpaint_losses(
-                outp, c, m, t, weights_dev, cfg.known_weight, cfg.obstacle_weight
-            )
-            total = terms["total"]
-            if adv:
-                assert critics is not None and opt_d is not None
-                hole = m & (c == 0)
-                real, fake = critic_pair(outp.refined, c, m, t)
-                size = real.shape[-1] // 2
-                real_l, fake_l = local_crops(real, hole, size), local_crops(fake, hole, size)
-                d_loss = (
-                    critics["global"](fake.detach()).mean() - critics["global"](real).mean()
-                    + critics["local"](fake_l.detach()).mean() - critics["local"](real_l).mean()
-                    + cfg.gp_weight * gradient_penalty(critics["global"], real, fake.detach())
-                    + cfg.gp_weight * gradient_penalty(critics["local"], real_l, fake_l.detach())
-                )
-                opt_d.zero_grad(set_to_none=True)
-                d_loss.backward()
-                opt_d.step()
-                critics.requires_grad_(False)
-                g_adv = -(critics["global"](fake).mean() + critics["local"](fake_l).mean())
-                critics.requires_grad_(True)
-                total = total + cfg.adv_weight * g_adv
-                terms["critic"] = d_loss.detach()
-                terms["adv_g"] = g_adv.detach()
-            for group in opt.param_groups:
-                group["lr"] = lr_at(cfg, step, cfg.epochs * n_batches)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            batch_in_epoch += 1
+            lr = lr_at(cfg, p.step, cfg.epochs * n_batches)
+            terms, total = _train_step(nets, cfg, b, weights_dev, lr, device, run.bf16)
+            p.step += 1
+            p.batch_in_epoch += 1
             for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach())
-            sums["n"] = sums.get("n", 0.0) + 1.0
+                p.sums[k] = p.sums.get(k, 0.0) + float(v.detach())
+            p.sums["n"] = p.sums.get("n", 0.0) + 1.0
             bar.set_postfix(loss=f"{float(total.detach()):.3f}")
-            if run.max_steps is not None and step >= run.max_steps:
+            if run.max_steps is not None and p.step >= run.max_steps:
                 stopped = True
                 break
             if time.monotonic() - last_save >= run.checkpoint_minutes * 60:
-                save_state()
+                save()
                 last_save = time.monotonic()
         bar.close()
-        if stopped and batch_in_epoch < n_batches:
+        if stopped and p.batch_in_epoch < n_batches:
             break  # mid-epoch stop: the checkpoint below carries the partial epoch
-        # end of epoch
-        n = max(sums.get("n", 0.0), 1.0)
-        val_miou, val_obst = (float("nan"), float("nan"))
+        val = (float("nan"), float("nan"))
         if len(val_set):
-            val_miou, val_obst = validate(model, val_set, device, cfg.batch, run.bf16)
-        row = {
-            "epoch": epoch + 1,
-            "step": step,
-            "seconds": round(seconds + time.monotonic() - t_start, 1),
-            "loss_total": _fmt(sums.get("total", 0.0) / n),
-            "loss_coarse": _fmt(sums.get("coarse", 0.0) / n),
-            "loss_refined": _fmt(sums.get("refined", 0.0) / n),
-            "loss_known": _fmt(sums["known"] / n) if "known" in sums else None,
-            "loss_obstacle": _fmt(sums["obstacle"] / n) if "obstacle" in sums else None,
-            "critic": _fmt(sums["critic"] / n) if "critic" in sums else None,
-            "adv_g": _fmt(sums["adv_g"] / n) if "adv_g" in sums else None,
-            "val_miou": _fmt(val_miou),
-            "val_obstacle_iou": _fmt(val_obst),
-            "val_pairs": len(val_set),
-        }
-        rows.append(row)
-        picked = val_obst if cfg.select == "obstacle_iou" else val_miou
+            val = validate(nets.model, val_set, device, cfg.batch, run.bf16)
+        row = _epoch_row(p, elapsed(), val, len(val_set))
+        p.rows.append(row)
+        picked = val[1] if cfg.select == "obstacle_iou" else val[0]
         score = picked if math.isfinite(picked) else None
-        if score is None or score > best:
-            best = score if score is not None else best
+        if score is None or score > p.best:
+            p.best = score if score is not None else p.best
             save_export(
-                out / "inpaint.pt", model, cfg.model,
-                {**meta, "epoch": epoch + 1, "step": step, "val_miou": _fmt(val_miou)},
+                out / "inpaint.pt", nets.model, cfg.model,
+                {**meta, "epoch": p.epoch + 1, "step": p.step, "val_miou": _fmt(val[0])},
             )
-        epoch += 1
-        batch_in_epoch = 0
-        sums = {}
-        _write_log(out / "log.csv", rows)
+        p.epoch += 1
+        p.batch_in_epoch = 0
+        p.sums = {}
+        _write_log(out / "log.csv", p.rows)
         if run.progress:
             tqdm.write(
-                f"epoch {epoch}: loss {row['loss_total']} val mIoU {row['val_miou']} "
+                f"epoch {p.epoch}: loss {row['loss_total']} val mIoU {row['val_miou']} "
                 f"obstacle IoU {row['val_obstacle_iou']}"
             )
-    save_state()
-    return {"rows": rows, "step": step, "epoch": epoch, "best_miou": best}
+    save()
+    return {"rows": p.rows, "step": p.step, "epoch": p.epoch, "best_miou": p.best}
