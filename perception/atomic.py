@@ -58,5 +58,7 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
 
 def atomic_save_npz(path: str | Path, compressed: bool = True, **arrays: np.ndarray) -> None:
     buf = io.BytesIO()
-    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    # Any: numpy's stubs see **dict[str, ndarray] as possibly filling savez's allow_pickle: bool.
+    kw: dict[str, Any] = arrays
+    (np.savez_compressed if compressed else np.savez)(buf, **kw)
     atomic_write_bytes(path, buf.getvalue())

@@ -269,7 +269,7 @@ def voxels_to_bev(
         ],
         axis=1,
     )
-    if calib is not None:
+    if calib is not None and image_size is not None:  # both or neither, checked above
         fov = camera_fov_mask(centres, calib, image_size)
         centres, cls = centres[fov], cls[fov]
     return _top_class(centres, cls, grid, config.z_min, 1)

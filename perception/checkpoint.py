@@ -1,8 +1,8 @@
-"""Loading published checkpoints safely: weights-only unpickling and key-by-key checks.
+"""Checkpoint files: weights-only loading, key-by-key checks, atomic saving.
 
-Every model loader goes through here so that a wrong file fails the same way: a ``ValueError``
-naming the file and the first key that does not fit (missing, unexpected, or of another shape).
-A model is never left with random weights silently.
+Every model loader (segmentation, stereo, inpainting) goes through here so that a wrong file
+fails the same way: a ``ValueError`` naming the file and the first key that does not fit
+(missing, unexpected, or of another shape). A model is never left with random weights silently.
 """
 
 from __future__ import annotations
@@ -14,7 +14,16 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["load_checkpoint", "extract_state_dict", "check_state_dict", "load_state_dict_checked"]
+from perception.atomic import atomic_path
+
+__all__ = [
+    "load_checkpoint",
+    "read_checkpoint",
+    "extract_state_dict",
+    "check_state_dict",
+    "load_state_dict_checked",
+    "torch_save_atomic",
+]
 
 # Buffers a checkpoint may lack without harm: torch < 0.4.1 BatchNorm had no batch counter, and
 # it only matters for momentum=None training, never in eval mode.
@@ -48,7 +57,20 @@ def load_checkpoint(
         with torch.serialization.safe_globals(list(safe_globals)):
             return torch.load(p, map_location=map_location, weights_only=True)
     except Exception as e:  # corrupt files fail in many ways (pickle, struct, zip, EOF)
-        raise ValueError(f"{p}: not a loadable weights-only checkpoint: {_reason(e)}") from None
+        raise ValueError(f"{p}: not a readable weights-only checkpoint: {_reason(e)}") from None
+
+
+def read_checkpoint(
+    path: str | Path,
+    map_location: str | torch.device = "cpu",
+    safe_globals: Iterable[Any] = (),
+) -> dict[str, Any]:
+    """``load_checkpoint`` of a file whose top level must be a dict (this project's own
+    training and export files); anything else is a ``ValueError`` naming the file."""
+    obj = load_checkpoint(path, map_location, safe_globals)
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: checkpoint is a {type(obj).__name__}, expected a dict")
+    return obj
 
 
 def extract_state_dict(
@@ -122,3 +144,9 @@ def load_state_dict_checked(
     if leftover or result.unexpected_keys:  # cannot happen after the check; kept as a guard
         raise ValueError(f"{source}: state dict does not fit the model ({leftover[:1]})")
     return model
+
+
+def torch_save_atomic(obj: Any, path: str | Path) -> None:
+    """``torch.save`` to a temp file beside ``path``, then rename (no half-written file)."""
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)

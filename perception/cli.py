@@ -7,7 +7,8 @@ import argparse
 from pathlib import Path
 
 from perception.bev import BevConfig
-from perception.dataset import build_dataset, grid_for_resolution, parse_sequences
+from perception.dataset import build_dataset, grid_for_resolution
+from perception.sequences import parse_sequences
 
 __all__ = ["register"]
 

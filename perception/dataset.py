@@ -42,7 +42,6 @@ from perception.labels import NUM_TRAIN, TRAIN_NAMES, raw_to_train
 from perception.render import read_bev_png, render_bev, write_png
 
 __all__ = [
-    "parse_sequences",
     "grid_for_resolution",
     "Pair",
     "read_pair",
@@ -56,29 +55,6 @@ __all__ = [
 ]
 
 PAIR_KEYS: tuple[str, ...] = ("input", "mask", "target", "meta")
-
-
-def parse_sequences(spec: str) -> list[str]:
-    """'00-09' / '10' / '00,02' / '00-03,08' -> sorted two-digit names without repeats."""
-    out: set[int] = set()
-    for part in spec.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        lo, sep, hi = part.partition("-")
-        try:
-            a = int(lo)
-            b = int(hi) if sep else a
-        except ValueError:
-            raise ValueError(
-                f"--sequences: {part!r} is not a sequence number or range like 00-09"
-            ) from None
-        if a < 0 or b < a:
-            raise ValueError(f"--sequences: bad range {part!r}")
-        out.update(range(a, b + 1))
-    if not out:
-        raise ValueError(f"--sequences: no sequence in {spec!r}")
-    return [f"{s:02d}" for s in sorted(out)]
 
 
 def grid_for_resolution(resolution: float, base: GridSpec = DEFAULT_GRID) -> GridSpec:

@@ -60,7 +60,7 @@ class GridSpec:
         ros = np.floor((np.asarray(y, dtype=np.float64) - self.y_min) / self.resolution)
         return (self.rows - 1 - ros).astype(np.int64), col.astype(np.int64)
 
-    def ros_row(self, row: np.ndarray) -> np.ndarray:
+    def ros_row(self, row: np.ndarray | int) -> np.ndarray:
         """Image row (row 0 = y_max) <-> ROS row (row 0 = y_min); its own inverse."""
         return self.rows - 1 - np.asarray(row)
 

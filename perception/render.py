@@ -7,6 +7,11 @@ Decoding (paper PNGs are anti-aliased): each pixel snaps to the nearest of the c
 white and grey within ``tolerance`` (Euclidean RGB). A pixel farther than that from every
 palette colour (e.g. black, text, other blends) is treated as unknown outside the hull: it is
 neither trusted as a class nor sent to the inpainter.
+
+Obstacle maps share one colour scheme, ``OBSTACLE_MAP_RGB`` (the colours of the service PNG
+panel's legend): free a light cream (not white, the BEV's "to inpaint"), obstacles near black,
+unknown light grey, with a red path, a teal start marker and a blue goal. ``obstacle_rgb``
+draws a class grid in it (the reproduction's Figure 4 obstacle row).
 """
 
 from __future__ import annotations
@@ -17,9 +22,50 @@ import cv2
 import numpy as np
 
 from perception.atomic import atomic_write_bytes
-from perception.labels import DECODE_RGB, DECODE_TRAIN, INPAINT_RGB, TRAIN_RGB, UNKNOWN_RGB
+from perception.labels import (
+    DECODE_RGB,
+    DECODE_TRAIN,
+    INPAINT_RGB,
+    OBSTACLE_TRAIN,
+    TRAIN_RGB,
+    UNKNOWN_RGB,
+)
 
-__all__ = ["render_bev", "decode_bev", "read_bev_png", "write_png"]
+__all__ = [
+    "render_bev",
+    "decode_bev",
+    "read_bev_png",
+    "write_png",
+    "obstacle_rgb",
+    "OBSTACLE_MAP_RGB",
+    "FREE_RGB",
+    "OBSTACLE_RGB",
+    "UNKNOWN_CELL_RGB",
+    "PATH_RGB",
+    "START_RGB",
+    "GOAL_RGB",
+]
+
+RGB = tuple[int, int, int]
+
+# Obstacle-map colours (RGB), those of the service panel's legend. Free is a light cream, not
+# white: white is the BEV panels' "to inpaint" (the method's convention), and a legend must
+# tell the two apart.
+FREE_RGB: RGB = (250, 244, 222)
+OBSTACLE_RGB: RGB = (40, 40, 40)
+UNKNOWN_CELL_RGB: RGB = (200, 200, 200)  # an obstacle map's unknown; the BEV's is UNKNOWN_RGB
+PATH_RGB: RGB = (230, 30, 30)
+START_RGB: RGB = (0, 200, 200)  # teal: far from every class colour (vegetation, terrain green)
+GOAL_RGB: RGB = (30, 80, 255)
+OBSTACLE_MAP_RGB: dict[str, RGB] = {
+    "free": FREE_RGB,
+    "obstacle": OBSTACLE_RGB,
+    "unknown": UNKNOWN_CELL_RGB,
+    "path": PATH_RGB,
+    "start": START_RGB,
+    "goal": GOAL_RGB,
+}
+"""The obstacle-map scheme by role, e.g. for a legend."""
 
 
 def render_bev(classes: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -36,6 +82,19 @@ def render_bev(classes: np.ndarray, mask: np.ndarray | None = None) -> np.ndarra
             raise ValueError(f"mask shape {mask.shape} != classes shape {classes.shape}")
         rgb[unknown & mask] = INPAINT_RGB
     return rgb
+
+
+def obstacle_rgb(classes: np.ndarray) -> np.ndarray:
+    """Train ids (H, W) -> obstacle map RGB (H, W, 3): obstacle classes ``OBSTACLE_RGB``,
+    other classes ``FREE_RGB``, unknown (0) ``UNKNOWN_CELL_RGB``."""
+    classes = np.asarray(classes)
+    if classes.ndim != 2:
+        raise ValueError(f"obstacle_rgb expects a 2-D class grid, got shape {classes.shape}")
+    img = np.empty((*classes.shape, 3), np.uint8)
+    img[:] = UNKNOWN_CELL_RGB
+    img[classes > 0] = FREE_RGB
+    img[OBSTACLE_TRAIN[classes.astype(np.intp)]] = OBSTACLE_RGB
+    return img
 
 
 def decode_bev(rgb: np.ndarray, tolerance: float = 30.0) -> tuple[np.ndarray, np.ndarray]:

@@ -323,6 +323,48 @@ def compute_shortest_path(
 
 
 @njit(cache=True, nogil=True)
+def _repair(
+    state,
+    cost,
+    has_cost,
+    width,
+    g,
+    rhs,
+    hk1,
+    hk2,
+    hnode,
+    pos,
+    size,
+    todo,
+    n_todo,
+    mark,
+    start,
+    goal,
+    km,
+    corner_cutting,
+    h_scale,
+    mode,
+):  # pragma: no cover - compiled
+    """Recompute rhs from all moves for the cells ``todo[:n_todo]`` (and clear their ``mark``);
+    re-queue the ones that became inconsistent. Returns the heap size."""
+    for j in range(n_todo):
+        u = todo[j]
+        mark[u] = 0
+        if u == goal:
+            continue
+        # A padding cell is BLOCKED, so its rhs stays inf (it is never queued).
+        if state[u] == BLOCKED:
+            new_rhs = INF
+        else:
+            new_rhs = _best_successor(state, cost, has_cost, width, g, u, corner_cutting)[0]
+        rhs[u] = new_rhs
+        size = _update_vertex(
+            g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale, mode
+        )
+    return size
+
+
+@njit(cache=True, nogil=True)
 def update_cells(
     state: np.ndarray,
     cost: np.ndarray,
@@ -370,21 +412,100 @@ def update_cells(
                     mark[v] = 1
                     todo[n_todo] = v
                     n_todo += 1
-    for j in range(n_todo):
-        u = todo[j]
-        mark[u] = 0
-        if u == goal:
-            continue
-        # A padding cell is BLOCKED, so its rhs stays inf (it is never queued).
-        if state[u] == BLOCKED:
-            new_rhs = INF
-        else:
-            new_rhs = _best_successor(state, cost, has_cost, width, g, u, corner_cutting)[0]
-        rhs[u] = new_rhs
-        size = _update_vertex(
-            g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale, mode
-        )
+    size = _repair(
+        state,
+        cost,
+        has_cost,
+        width,
+        g,
+        rhs,
+        hk1,
+        hk2,
+        hnode,
+        pos,
+        size,
+        todo,
+        n_todo,
+        mark,
+        start,
+        goal,
+        km,
+        corner_cutting,
+        h_scale,
+        mode,
+    )
     return size, flipped
+
+
+@njit(cache=True, nogil=True)
+def update_costs(
+    state: np.ndarray,
+    cost: np.ndarray,
+    has_cost: bool,
+    width: int,
+    g: np.ndarray,
+    rhs: np.ndarray,
+    hk1: np.ndarray,
+    hk2: np.ndarray,
+    hnode: np.ndarray,
+    pos: np.ndarray,
+    size: int,
+    cells: np.ndarray,
+    values: np.ndarray,
+    mark: np.ndarray,
+    start: int,
+    goal: int,
+    km: float,
+    corner_cutting: bool,
+    h_scale: float,
+    mode: int,
+) -> tuple[int, int]:
+    """Set `cost[cells[i]] = values[i]` and repair rhs where move costs changed.
+
+    A cell's cost enters the cost of every move with an end in it (never of a move that only
+    passes its corner), so the cell and its 8 neighbours get their rhs recomputed, as in
+    `update_cells`. Values must be >= `h_scale` (the heuristic stays a lower bound); the caller
+    checks. Returns (heap size, cells whose cost changed).
+    """
+    changed = 0
+    todo = np.empty(9 * cells.size, np.int64)
+    n_todo = 0
+    for i in range(cells.size):
+        u = cells[i]
+        if cost[u] == values[i]:
+            continue
+        cost[u] = values[i]
+        changed += 1
+        for dr in range(-1, 2):
+            for dc in range(-1, 2):
+                v = u + dr * width + dc
+                if mark[v] == 0:
+                    mark[v] = 1
+                    todo[n_todo] = v
+                    n_todo += 1
+    size = _repair(
+        state,
+        cost,
+        has_cost,
+        width,
+        g,
+        rhs,
+        hk1,
+        hk2,
+        hnode,
+        pos,
+        size,
+        todo,
+        n_todo,
+        mark,
+        start,
+        goal,
+        km,
+        corner_cutting,
+        h_scale,
+        mode,
+    )
+    return size, changed
 
 
 @njit(cache=True, inline="always")

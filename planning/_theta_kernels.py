@@ -188,3 +188,107 @@ def search(
     if not found:
         return np.inf, expansions, np.empty(0, np.int64)
     return g[goal], expansions, trace_path(parent, goal)
+
+
+@njit(cache=True, nogil=True)
+def _drive_segment(state, width, a, b, corner_cutting, out, n):  # pragma: no cover - compiled
+    """Append to ``out[n:]`` the cells after `a` up to `b` that a robot moving one 8-connected
+    move at a time drives along the segment a-b; returns the new count.
+
+    The supercover walk of `line_of_sight` (cells the segment crosses, in order; consecutive
+    cells 4-adjacent, or diagonal where the segment passes exactly through a corner), then, from
+    the left, every straight move pair (row step + column step) merged into the diagonal move
+    between its ends when A*'s move rule allows it (always with `corner_cutting`; without, the
+    other corner cell must be free too). On a clear segment every cell lies on the segment's
+    supercover, so all are free, and in the open the count is max(|dr|, |dc|), the fewest moves.
+    """
+    ar = a // width
+    ac = a - ar * width
+    br = b // width
+    bc = b - br * width
+    n_r = br - ar if br >= ar else ar - br
+    n_c = bc - ac if bc >= ac else ac - bc
+    s_r = 1 if br >= ar else -1
+    s_c = 1 if bc >= ac else -1
+    r = ar
+    c = ac
+    i = 0
+    j = 0
+    pend = -1  # a cell reached by a straight move, held back until we know whether it merges
+    prev = a  # the last cell written (or the segment's start)
+    while i < n_r or j < n_c:
+        if i >= n_r:
+            c += s_c
+            j += 1
+        elif j >= n_c:
+            r += s_r
+            i += 1
+        else:
+            tr = (2 * i + 1) * n_c
+            tc = (2 * j + 1) * n_r
+            if tr < tc:
+                r += s_r
+                i += 1
+            elif tc < tr:
+                c += s_c
+                j += 1
+            else:
+                r += s_r
+                c += s_c
+                i += 1
+                j += 1
+        v = r * width + c
+        if pend >= 0:
+            # prev -> pend -> v: two straight moves at right angles merge into prev -> v.
+            pr = prev // width
+            pc = prev - pr * width
+            dr = r - pr
+            dc = c - pc
+            if (dr == 1 or dr == -1) and (dc == 1 or dc == -1):
+                other = pr * width + c if pend == (pr + dr) * width + pc else (pr + dr) * width + pc
+                if corner_cutting or state[other] != BLOCKED:
+                    out[n] = v
+                    n += 1
+                    prev = v
+                    pend = -1
+                    continue
+            out[n] = pend
+            n += 1
+            prev = pend
+            pend = -1
+        pr = prev // width
+        pc = prev - pr * width
+        if r != pr and c != pc:  # a diagonal move through a corner: never merged
+            out[n] = v
+            n += 1
+            prev = v
+        else:
+            pend = v
+    if pend >= 0:
+        out[n] = pend
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def drive_cells(
+    state: np.ndarray, width: int, waypoints: np.ndarray, corner_cutting: bool
+) -> np.ndarray:
+    """The 8-connected cells (flat padded, int64) a robot drives along the polyline
+    `waypoints` (flat padded, int64, each segment clear): the first waypoint, then
+    `_drive_segment` for each segment (every waypoint is on the result)."""
+    total = 1
+    for k in range(waypoints.size - 1):
+        a = waypoints[k]
+        b = waypoints[k + 1]
+        ar = a // width
+        br = b // width
+        dr = br - ar
+        dc = (b - br * width) - (a - ar * width)
+        total += (dr if dr >= 0 else -dr) + (dc if dc >= 0 else -dc)
+    out = np.empty(total, np.int64)
+    out[0] = waypoints[0]
+    n = 1
+    for k in range(waypoints.size - 1):
+        n = _drive_segment(state, width, waypoints[k], waypoints[k + 1], corner_cutting, out, n)
+    return out[:n]

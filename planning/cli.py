@@ -15,6 +15,10 @@ Decisions worth knowing:
   be stopped by an obstacle somebody observed.
 * Obstacle grids are built at full resolution, then pooled by ``--scale`` (a coarse cell is
   occupied if any fine cell is); the sensor cell and all trials live on the pooled grid.
+* ``--planner`` picks the simulated robot's planner (``planning.simulate.Planner``): A* (default,
+  the method's), D* Lite (incremental across a trial's replans; same path costs as A*) or Theta*
+  (any-angle, driven cell by cell). Theta* has no cell costs, so it refuses a run where a map is
+  planned with imagined-cell costs (``--observed``/``--demo`` without ``--imagined walls``).
 * Trials are sampled on the cells free on every map (all belief maps and the GT); with
   ``--trials-file`` they are read from it when it exists (its trials win over ``--trials`` and
   ``--seed``) and written to it otherwise, so several runs compare on exactly the same pairs.
@@ -55,6 +59,9 @@ from planning.trials import (
 __all__ = ["register", "run_eval_planning", "parse_map_arg"]
 
 GT_NAME = "GT"
+# planning.simulate.Planner's values, spelled out so that building the parser does not import
+# numba (a test checks they agree).
+PLANNER_CHOICES = ("astar", "dstar", "theta")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 
 
@@ -63,9 +70,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "eval-planning",
         help="Replanning study (the method's Table 1) over BEV maps and their ground truth.",
         description=(
-            "Simulate a robot that plans A* on each map, drives over the ground truth with a "
-            "360-degree sensor and replans when its path is blocked; report path steps and "
-            "replans as in the method's Table 1, and draw the driven paths."
+            "Simulate a robot that plans on each map (A* by default, see --planner), drives over "
+            "the ground truth with a 360-degree sensor and replans when its path is blocked; "
+            "report path steps and replans as in the method's Table 1, and draw the driven paths."
         ),
     )
     p.add_argument(
@@ -166,16 +173,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "or are walls where their class is an obstacle (the method's rule).",
     )
     p.add_argument(
-        "--lambda", dest="lam", type=float, default=8.0, metavar="L",
+        "--lambda",
+        dest="lam",
+        type=float,
+        default=8.0,
+        metavar="L",
         help="Cost per unit of obstacle probability of an imagined cell (default 8).",
     )
     p.add_argument(
-        "--robot-radius", type=float, default=0.0, metavar="CELLS",
+        "--robot-radius",
+        type=float,
+        default=0.0,
+        metavar="CELLS",
         help="Disk robot radius in planning cells: maps and GT are inflated by it (default 0).",
     )
     p.add_argument(
-        "--corner-cutting", action=argparse.BooleanOptionalAction, default=True,
+        "--corner-cutting",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="Allow diagonal moves past an obstacle's corner (default on, the method's).",
+    )
+    p.add_argument(
+        "--planner",
+        choices=PLANNER_CHOICES,
+        default="astar",
+        help="Planner of the simulated robot: astar (A* from scratch on every plan; default, the "
+        "method's), dstar (D* Lite, incremental across a trial's replans, same path costs as "
+        "A*) or theta (Theta*, any-angle paths driven cell by cell; obstacle grids only, so "
+        "with --observed/--demo it needs --imagined walls).",
     )
     p.add_argument("--no-progress", action="store_true", help="Do not show tqdm progress bars.")
     p.add_argument("--out", required=True, metavar="DIR", help="Output folder.")
@@ -239,8 +264,10 @@ def _load_inputs(
     if args.observed:
         observed, _ = load_class_grid(args.observed)
         if observed.shape != gt.shape:
-            raise ValueError(f"--observed {args.observed} is {observed.shape} but the GT is "
-                             f"{gt.shape}; all maps must have the same shape")
+            raise ValueError(
+                f"--observed {args.observed} is {observed.shape} but the GT is "
+                f"{gt.shape}; all maps must have the same shape"
+            )
     source = {"demo": False, "gt": args.gt, "maps": dict(pairs), "observed": args.observed}
     return maps, gt, source, observed, probs
 
@@ -273,6 +300,7 @@ def run_eval_planning(args: argparse.Namespace) -> int:
     # this command's parser (``register``) without running it.
     from scipy import ndimage
 
+    from perception.cli_util import CliError
     from planning.belief import CellSource, TrustConfig, cell_sources, disk, trust_costs
     from planning.evaluate import (
         markdown_table,
@@ -282,7 +310,7 @@ def run_eval_planning(args: argparse.Namespace) -> int:
         write_paths_png,
     )
     from planning.probabilistic import pool_cost
-    from planning.simulate import SimConfig
+    from planning.simulate import PLANNER_NAMES, Planner, SimConfig
 
     t0 = time.perf_counter()
     if args.trials < 1:
@@ -293,7 +321,9 @@ def run_eval_planning(args: argparse.Namespace) -> int:
         sense_every=args.sense_every,
         step_budget=args.step_budget,
         corner_cutting=args.corner_cutting,
+        planner=Planner(args.planner),
     )
+    planner_name = PLANNER_NAMES[config.planner]
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise NotADirectoryError(f"--out {out}: exists and is not a folder")
@@ -314,6 +344,12 @@ def run_eval_planning(args: argparse.Namespace) -> int:
         if unknown is UnknownPolicy.OCCUPIED:
             lethal |= src == CellSource.UNKNOWN
         beliefs[name], costs[name] = pool_cost(lethal, cost, factor)
+    if costs and config.planner is Planner.THETA:
+        raise CliError(
+            f"--planner theta plans on obstacle grids only (Theta* has no cell costs), but "
+            f"{', '.join(sorted(costs))} would be planned with imagined-cell costs: add "
+            "--imagined walls, or use --planner astar or dstar"
+        )
     gt = downsample_occupied(obstacle_grid(gt_classes, UnknownPolicy.FREE), factor)
     beliefs[GT_NAME] = gt
     if args.robot_radius > 0:
@@ -348,6 +384,7 @@ def run_eval_planning(args: argparse.Namespace) -> int:
             "sense_every": config.sense_every,
             "step_budget": config.budget_for(gt.shape),
             "corner_cutting": config.corner_cutting,
+            "planner": config.planner.value,
         },
         "path_steps_counted_as": "moves (the method's path steps = moves + 1)",
         "std": "population (ddof=0)",
@@ -357,8 +394,9 @@ def run_eval_planning(args: argparse.Namespace) -> int:
     paths: dict[str, dict[str, list[list[int]]]] = {}
     for mode, trials in sets.items():
         desc = f"{mode.value} start"
-        results = run_study(beliefs, gt, trials, config, progress=not args.no_progress, desc=desc,
-                            costs=costs)
+        results = run_study(
+            beliefs, gt, trials, config, progress=not args.no_progress, desc=desc, costs=costs
+        )
         summaries = {name: summarize(rs) for name, rs in results.items()}
         if mode is StartMode.FIXED:
             title = (
@@ -367,7 +405,7 @@ def run_eval_planning(args: argparse.Namespace) -> int:
             )
         else:
             title = f"Random start, {len(trials)} trials"
-        tables.append(markdown_table(summaries, title))
+        tables.append(markdown_table(summaries, title, planner=planner_name))
         for name, rs in results.items():
             write_paths_png(
                 out / f"paths_{mode.value}_{safe_name(name)}.png", beliefs[name], rs, trials
@@ -385,9 +423,14 @@ def run_eval_planning(args: argparse.Namespace) -> int:
         f"Planning study: {gt.shape[0]}x{gt.shape[1]} planning grid (scale 1/{factor}), "
         f"sensor range {config.sensor_range:g} cells, sense every {config.sense_every} moves, "
         f"belief unknown = {unknown.value}, GT unknown = free, seed {args.seed}"
-        + (f"; imagined cells of {', '.join(sorted(costs))} cost 1 + {args.lam:g} * p (only "
-           "observed obstacles are walls)" if costs else "")
+        + (
+            f"; imagined cells of {', '.join(sorted(costs))} cost 1 + {args.lam:g} * p (only "
+            "observed obstacles are walls)"
+            if costs
+            else ""
+        )
         + (f"; robot radius {args.robot_radius:g} cells" if args.robot_radius > 0 else "")
+        + (f"; planner {planner_name}" if config.planner is not Planner.ASTAR else "")
         + "."
     )
     text = "\n".join([header, "", *tables])

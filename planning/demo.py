@@ -31,6 +31,7 @@ grid and scaled to the requested shape.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -87,7 +88,7 @@ class _Canvas:
         self.sy = shape[0] / DEMO_SHAPE[0]
         self.sx = shape[1] / DEMO_SHAPE[1]
 
-    def _pts(self, rc: list[tuple[float, float]]) -> np.ndarray:
+    def _pts(self, rc: Sequence[tuple[float, float]]) -> np.ndarray:
         # cv2 takes (x, y) = (col, row) integer points; the shift keeps sub-cell precision.
         return np.array([[c * self.sx * 16, r * self.sy * 16] for r, c in rc], np.int32)
 
@@ -100,7 +101,7 @@ class _Canvas:
             label
         )
 
-    def street(self, rc: list[tuple[float, float]], width: float, label: int) -> None:
+    def street(self, rc: Sequence[tuple[float, float]], width: float, label: int) -> None:
         t = max(1, round(width * (self.sx + self.sy) / 2))
         cv2.polylines(self.grid, [self._pts(rc)], False, int(label), t, cv2.LINE_8, shift=4)
 

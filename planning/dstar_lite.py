@@ -13,6 +13,7 @@ Use, as in the replanning simulator::
     path = planner.plan(robot)                 # first plan: a full backward search
     ...                                        # robot drives, senses; belief changes
     planner.update_belief(belief)              # or update_cells(cells, values)
+    planner.update_cost_grid(cost)             # with cell_cost: or update_costs(cells, costs)
     path = planner.plan(robot)                 # replan from where the robot now stands
 
 ``plan(cell)`` moves the robot there first (``move_to``); the key modifier km is updated lazily, as
@@ -64,6 +65,9 @@ class DStarLite:
         whole band: many more expansions, the same costs). See `planning._dstar_kernels`.
     Raises ValueError for a bad grid, a goal outside the grid or on an obstacle, or a bad
     ``cell_cost``.
+
+    With ``cell_cost``, costs may change between plans too (``update_costs`` /
+    ``update_cost_grid``), as long as none drops below the smallest cost given here.
 
     Stats: ``last_expansions`` (cells expanded by the latest plan), ``total_expansions``,
     ``plans`` (number of plans so far).
@@ -144,6 +148,18 @@ class DStarLite:
         """The planner's belief, (rows, cols) bool (a copy)."""
         return self._belief.copy()
 
+    @property
+    def min_cost(self) -> float:
+        """The smallest cell cost allowed (1 without ``cell_cost``): the heuristic's scale."""
+        return self._h_scale
+
+    @property
+    def cell_cost(self) -> np.ndarray | None:
+        """The planner's cell costs, (rows, cols) float64 (a copy); None without ``cell_cost``."""
+        if not self._has_cost:
+            return None
+        return self._cost.reshape(self._shape[0] + 2, self._width)[1:-1, 1:-1].copy()
+
     # -- robot and belief ---------------------------------------------------------------------
 
     def move_to(self, cell: Sequence[int]) -> None:
@@ -190,12 +206,75 @@ class DStarLite:
         r, c = np.divmod(changed, self._shape[1])
         return self._apply(((r + 1) * self._width + c + 1).astype(np.int64), occ.ravel()[changed])
 
+    def update_costs(
+        self, cells: np.ndarray | Sequence[Sequence[int]], costs: float | np.ndarray
+    ) -> int:
+        """Set cell costs: ``cells`` (k, 2) int (row, col), ``costs`` a number or (k,) numbers.
+
+        Only for a planner built with ``cell_cost``. A cost must be finite and no smaller than
+        the smallest ``cell_cost`` value the planner was built with (``min_cost``): the heuristic
+        is scaled by it, and a cheaper cell would make it overestimate. Returns how many cells
+        actually changed; later entries win for repeated cells. ValueError otherwise.
+        """
+        if not self._has_cost:
+            raise ValueError("this D* Lite planner was built without cell_cost; costs are fixed")
+        arr = np.asarray(cells)
+        if arr.size == 0:
+            return 0
+        if arr.ndim != 2 or arr.shape[1] != 2 or arr.dtype.kind not in "iu":
+            raise ValueError(
+                f"cells must be a (k, 2) int array of (row, col), got {arr.shape} {arr.dtype}"
+            )
+        arr = arr.astype(np.int64)
+        rows, cols = self._shape
+        bad = (arr[:, 0] < 0) | (arr[:, 0] >= rows) | (arr[:, 1] < 0) | (arr[:, 1] >= cols)
+        if bad.any():
+            cell = tuple(arr[int(np.argmax(bad))].tolist())
+            raise ValueError(f"cell {cell} is outside the grid of shape {self._shape}")
+        values = np.asarray(costs)
+        if values.dtype == np.bool_ or values.dtype.kind not in "iuf":
+            raise ValueError(f"costs must be real numbers, got dtype {values.dtype}")
+        values = values.astype(np.float64)
+        values = np.broadcast_to(values, (len(arr),)) if values.ndim == 0 else values
+        if values.shape != (len(arr),):
+            raise ValueError(f"costs has shape {values.shape}, expected ({len(arr)},)")
+        if not np.all(np.isfinite(values)):
+            raise ValueError("costs must be finite")
+        low = values < self._h_scale
+        if low.any():
+            i = int(np.argmax(low))
+            raise ValueError(
+                f"cost {values[i]} at {tuple(arr[i].tolist())} is below the planner's smallest "
+                f"cell cost {self._h_scale} (its heuristic scale): build a new planner"
+            )
+        return self._apply_costs(
+            (arr[:, 0] + 1) * self._width + arr[:, 1] + 1, np.ascontiguousarray(values)
+        )
+
+    def update_cost_grid(self, cell_cost: np.ndarray) -> int:
+        """Replace the cell costs by ``cell_cost`` ((rows, cols), as in `update_costs`); returns
+        the cells changed."""
+        cc = np.asarray(cell_cost)
+        if cc.shape != self._shape:
+            raise ValueError(f"cell_cost shape {cc.shape} != planner shape {self._shape}")
+        if not self._has_cost:
+            raise ValueError("this D* Lite planner was built without cell_cost; costs are fixed")
+        cc = cc.astype(np.float64, copy=False)
+        inner = self._cost.reshape(self._shape[0] + 2, self._width)[1:-1, 1:-1]
+        changed = np.flatnonzero(cc != inner)
+        if len(changed) == 0:
+            return 0
+        r, c = np.divmod(changed, self._shape[1])
+        return self.update_costs(np.stack([r, c], axis=1), cc.ravel()[changed])
+
     def copy(self) -> DStarLite:
         """An independent planner in the same state (to branch a search, or to time a replan
         repeatedly from one state)."""
         other = copy.copy(self)
         for name, value in vars(self).items():
-            if isinstance(value, np.ndarray) and name not in ("_cost", "_state"):
+            # _cost too: update_costs changes it in place (the 1-element no-cost stand-in is
+            # never written).
+            if isinstance(value, np.ndarray) and name != "_state" and value is not _NO_COST:
                 setattr(other, name, value.copy())
         other._state = other._state2d.reshape(-1)  # a view of the copied 2-D state
         return other
@@ -311,6 +390,24 @@ class DStarLite:
         self._belief[r - 1, c - 1] = self._state2d[r, c] == BLOCKED
         return int(flipped)
 
+    def _apply_costs(self, flat: np.ndarray, values: np.ndarray) -> int:
+        self._sync_km()
+        s = -1 if self._robot is None else self._flat(self._robot)
+        self._size, changed = _dk.update_costs(
+            *self._search_state(),
+            flat,
+            values,
+            self._mark,
+            s,
+            self._goal_flat,
+            self._km,
+            self._corner_cutting,
+            self._h_scale,
+            self._mode,
+        )
+        self._size = int(self._size)
+        return int(changed)
+
 
 class _NoObstacles:
     """Looks like an all-free bool grid of ``shape`` to `planning.astar._check_cell`."""
@@ -331,3 +428,6 @@ def warmup() -> None:
         planner.plan((0, 0))
         planner.update_cells([(2, 2)], True)
         planner.plan((0, 1))
+        if cost is not None:
+            planner.update_costs([(3, 2)], 2.0)
+            planner.plan((0, 1))

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from perception.render import write_png
+from perception.render import FREE_RGB, GOAL_RGB, OBSTACLE_RGB, PATH_RGB, START_RGB, write_png
 from planning.simulate import Outcome, SimConfig, TrialResult, simulate
 from planning.trials import TrialSet
 
@@ -118,8 +118,9 @@ def run_study(
     """Simulate every trial on every belief grid (name -> (H, W) bool) over ``gt`` (H, W) bool.
 
     ``costs``: name -> (H, W) float cell costs >= 1 for the beliefs planned with costs (the
-    trust-aware ones). Returns name -> results in trial order. Include the ground truth among
-    ``beliefs`` to get the GT column.
+    trust-aware ones). ``config.planner`` picks the planner (ValueError for Theta* with
+    costs). Returns name -> results in trial order. Include the ground truth among ``beliefs``
+    to get the GT column.
     """
     costs = costs or {}
     out: dict[str, list[TrialResult]] = {name: [] for name in beliefs}
@@ -148,8 +149,11 @@ _ROWS = (
 )
 
 
-def markdown_table(summaries: Mapping[str, MapSummary], title: str | None = None) -> str:
-    """Markdown table in the layout of the method's Table 1: one column per map."""
+def markdown_table(
+    summaries: Mapping[str, MapSummary], title: str | None = None, *, planner: str = "A*"
+) -> str:
+    """Markdown table in the layout of the method's Table 1: one column per map. ``planner``:
+    the simulated robot's planner, as the footnote names it."""
     names = list(summaries)
     lines = []
     if title:
@@ -162,7 +166,7 @@ def markdown_table(summaries: Mapping[str, MapSummary], title: str | None = None
     lines.append("")
     lines.append(
         "mean (std) over trials that reached the goal; replans (no path found) over trials "
-        "where A* found no path. Path steps are moves (the method counted cells visited, "
+        f"where {planner} found no path. Path steps are moves (the method counted cells visited, "
         "moves + 1)."
     )
     if budget:
@@ -174,14 +178,15 @@ def markdown_table(summaries: Mapping[str, MapSummary], title: str | None = None
     return "\n".join(lines) + "\n"
 
 
-# Figure colours (RGB).
-_FREE = (255, 255, 255)
-_OBST = (60, 60, 60)
-_DISCOVERED = (220, 30, 30)
-_PATH_OK = (30, 80, 220)
+# Figure colours (RGB): the obstacle-map scheme of the service's PNG panel (perception.render);
+# discovered obstacles and failed paths have colours of their own.
+_FREE = FREE_RGB
+_OBST = OBSTACLE_RGB
+_DISCOVERED = (200, 0, 200)
+_PATH_OK = PATH_RGB
 _PATH_FAIL = (240, 150, 0)
-_START = (20, 170, 40)
-_GOAL = (200, 0, 200)
+_START = START_RGB
+_GOAL = GOAL_RGB
 
 
 def draw_paths(
@@ -193,8 +198,9 @@ def draw_paths(
 ) -> np.ndarray:
     """The driven paths over a belief obstacle grid (H, W) bool -> RGB image (uint8).
 
-    Belief obstacles dark grey, obstacles discovered online (in any trial) red, paths that
-    reached the goal blue, failed ones orange, starts green dots, goals magenta crosses. The
+    Free cream, belief obstacles dark grey, obstacles discovered online (in any trial)
+    magenta, paths that reached the goal red, failed ones orange, starts teal dots, goals blue
+    crosses (the service panel's scheme, ``perception.render.OBSTACLE_MAP_RGB``). The
     grid is upscaled by an integer factor so the image is at least ``min_size`` px on its long
     side.
     """

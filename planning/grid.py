@@ -96,7 +96,7 @@ def downsample_occupied(occupied: np.ndarray, factor: int) -> np.ndarray:
     hc, wc = -(-h // f), -(-w // f)
     padded = np.zeros((hc * f, wc * f), dtype=bool)
     padded[:h, :w] = occupied
-    return padded.reshape(hc, f, wc, f).any(axis=(1, 3))
+    return np.asarray(padded.reshape(hc, f, wc, f).any(axis=(1, 3)))
 
 
 # Keys tried, in order, when an .npz file is read without naming one.
@@ -128,6 +128,7 @@ def load_class_grid(path: str | Path, key: str | None = None) -> tuple[np.ndarra
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     suffix = path.suffix.lower()
+    mask: np.ndarray | None
     if suffix == ".png":
         classes, mask = read_bev_png(path)
     elif suffix == ".npz":

@@ -1,5 +1,6 @@
-"""The replanning simulator: a robot drives an A* path over the ground truth, senses as it goes,
-and replans whenever its path turns out blocked (the method's protocol, section 4 of the paper).
+"""The replanning simulator: a robot drives a planned path over the ground truth, senses as it
+goes, and replans whenever its path turns out blocked (the method's protocol, section 4 of the
+paper). The method plans with A*; ``SimConfig.planner`` also offers D* Lite and Theta* (below).
 
 Protocol, per trial:
 
@@ -8,7 +9,8 @@ Protocol, per trial:
 2. Step 0 senses before the first plan: the robot observes its surroundings when it is switched
    on, as the method's sensor does while driving (a replan triggered by what was visible from the
    start cell would otherwise count against the map).
-3. It plans A* from its cell to ``goal`` on the belief and moves one cell per step along the path.
+3. It plans (A* by default, see *Planners*) from its cell to ``goal`` on the belief and moves one
+   cell per step along the path.
 4. Before every move it senses: every ``sense_every`` moves (default 2, the authors' choice) with
    the full 360-degree sensor of range ``sensor_range`` cells; on the other moves it still sees its
    8 neighbours. So the next path cell (always a neighbour) is known truthfully before it is
@@ -17,11 +19,31 @@ Protocol, per trial:
    seen free -> free). A cell is seen if it lies within ``sensor_range`` (Euclidean, in cells) and a
    ray from the robot's cell reaches it before (or at) the first ground-truth obstacle.
 6. If a cell of the remaining path is now occupied in the belief, the robot replans from its
-   current cell (one replan). If A* finds no path the trial ends ``no_path``; a trial still
+   current cell (one replan). If the planner finds no path the trial ends ``no_path``; a trial still
    driving after ``step_budget`` moves ends ``budget`` (a failure).
 
 Counting: ``moves`` is the number of one-cell moves driven. The method's "path steps" counted
 visited cells including the start, i.e. ``moves + 1`` (``TrialResult.visited``).
+
+Planners (``Planner``, ``SimConfig.planner``):
+
+* ``astar`` (default, the method's): 8-connected A* from scratch on every plan.
+* ``dstar``: D* Lite (`planning.dstar_lite`), one planner per trial, kept across its replans:
+  before each replan it gets the belief cells (and, with ``cell_cost``, the costs) that changed
+  since its last plan and repairs only the affected part of its search. Every plan costs the same
+  as A*'s on the same belief (same graph, same costs); among equal-cost paths it may pick
+  another one, so a drive can differ from A*'s after the first tie.
+* ``theta``: Theta* (`planning.theta_star`), any-angle, from scratch on every plan. The robot
+  still moves one cell per step: each straight segment of the plan is driven through the cells
+  it crosses, merged into diagonal moves where A*'s move rule allows (`drive_cells`; on open
+  ground a segment of (dr, dc) takes max(|dr|, |dc|) moves). ``moves`` / ``path`` count those
+  driven cells exactly as for the grid planners, and a believed obstacle on them triggers a
+  replan as for A*. ``TrialResult.polyline`` holds the straight-line route driven (the
+  waypoints reached plus every cell where it replanned), and ``length`` is that polyline's
+  Euclidean length. Theta* has no cell costs: ``cell_cost`` with ``theta`` is a ValueError.
+
+``TrialResult.length`` is the driven length in cells (Euclidean; for the grid planners the sum of
+the 1 / sqrt(2) moves); ``expansions`` the planner's node expansions over all plans of the trial.
 
 Rays are traced once per radius (``sensor_rays``); a sense step walks them in a compiled loop.
 Rays are digital lines, so a diagonal chain of obstacle cells (touching only at corners) can be
@@ -39,9 +61,13 @@ from enum import StrEnum
 import numba
 import numpy as np
 
-from planning.astar import astar
+from planning.astar import astar_search
+from planning.dstar_lite import DStarLite
+from planning.theta_star import drive_cells, path_length, theta_star
 
 __all__ = [
+    "Planner",
+    "PLANNER_NAMES",
     "SimConfig",
     "Outcome",
     "TrialResult",
@@ -65,6 +91,21 @@ def default_step_budget(shape: tuple[int, int]) -> int:
     return 20 * (int(shape[0]) + int(shape[1]))
 
 
+class Planner(StrEnum):
+    """Which planner the simulated robot uses (see the module docstring)."""
+
+    ASTAR = "astar"  # A* from scratch on every plan (default, the method's)
+    DSTAR = "dstar"  # D* Lite, incremental across one trial's replans
+    THETA = "theta"  # Theta*, any-angle; no cell costs
+
+
+PLANNER_NAMES: dict[Planner, str] = {
+    Planner.ASTAR: "A*",
+    Planner.DSTAR: "D* Lite",
+    Planner.THETA: "Theta*",
+}
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Simulator settings. Distances in cells."""
@@ -73,8 +114,16 @@ class SimConfig:
     sense_every: int = 2  # full sense every N moves (authors' code: 2; a real robot: 1)
     step_budget: int | None = None  # moves before "budget"; None = default_step_budget(shape)
     corner_cutting: bool = True  # passed to A*: diagonal moves past an occupied corner allowed
+    planner: Planner = Planner.ASTAR  # a Planner or its value ("astar", "dstar", "theta")
 
     def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "planner", Planner(self.planner))
+        except ValueError:
+            raise ValueError(
+                f"planner must be one of {', '.join(p.value for p in Planner)}, "
+                f"got {self.planner!r}"
+            ) from None
         if not (self.sensor_range >= 1.0 and math.isfinite(self.sensor_range)):
             raise ValueError(f"sensor_range must be >= 1 cell, got {self.sensor_range}")
         if int(self.sense_every) != self.sense_every or self.sense_every < 1:
@@ -90,7 +139,7 @@ class SimConfig:
 
 class Outcome(StrEnum):
     REACHED = "reached"
-    NO_PATH = "no_path"  # A* on the belief found no path (at the start or on a replan)
+    NO_PATH = "no_path"  # the planner found no path on the belief (at the start or on a replan)
     BUDGET = "budget"  # still driving after the step budget: counted as failed
 
 
@@ -104,6 +153,15 @@ class TrialResult:
     path: tuple[Cell, ...]  # driven cells, start first (len = moves + 1)
     discovered: tuple[Cell, ...] = field(repr=False)  # cells the belief had free, sensed occupied
     planned_moves: int | None = None  # moves of the first plan (None: no path at the start)
+    expansions: int = 0  # planner node expansions, all plans of the trial together
+    # Theta*: the straight-line route driven (waypoints reached and replan cells), else None.
+    polyline: tuple[Cell, ...] | None = field(default=None, repr=False)
+
+    @property
+    def length(self) -> float:
+        """Driven length in cells: Euclidean length of ``polyline`` (Theta*) or of ``path``
+        (8-connected moves of 1 or sqrt(2))."""
+        return path_length(self.polyline if self.polyline is not None else self.path)
 
     @property
     def visited(self) -> int:
@@ -121,6 +179,8 @@ class TrialResult:
             "replans": self.replans,
             "planned_moves": self.planned_moves,
             "discovered_obstacles": len(self.discovered),
+            "length_cells": round(self.length, 6),
+            "expansions": self.expansions,
         }
         if with_cells:
             d["path"] = [list(c) for c in self.path]
@@ -259,7 +319,16 @@ def sense(
         discovered = np.zeros(gt.shape, dtype=bool)
     return int(
         _sense_kernel(
-            gt, belief, discovered, int(cell[0]), int(cell[1]), dr, dc, length, full, _NO_COST,
+            gt,
+            belief,
+            discovered,
+            int(cell[0]),
+            int(cell[1]),
+            dr,
+            dc,
+            length,
+            full,
+            _NO_COST,
             False,
         )
     )
@@ -299,6 +368,55 @@ def _blocked(belief: np.ndarray, pr: np.ndarray, pc: np.ndarray, corner_cutting:
     return bool(belief[pr[:-1], pc[1:]].any() or belief[pr[1:], pc[:-1]].any())
 
 
+class _Plans:
+    """The trial's planner behind one call, ``plan(belief, cost, pos)`` -> the cells to drive
+    (start..goal, one 8-connected move apart) or None; ``expansions`` sums over the plans.
+
+    ``waypoints`` (Theta* only): after a plan, the indices into the returned cells of the
+    any-angle waypoints (for ``TrialResult.polyline``); None for the grid planners.
+    """
+
+    def __init__(self, config: SimConfig, goal: Cell, has_cost: bool) -> None:
+        self.kind = config.planner
+        self.goal = goal
+        self.corner_cutting = config.corner_cutting
+        self.has_cost = has_cost
+        self.expansions = 0
+        self.waypoints: list[int] | None = None
+        self._dstar: DStarLite | None = None
+
+    def plan(self, belief: np.ndarray, cost: np.ndarray, pos: Cell) -> list[Cell] | None:
+        plan_cost = cost if self.has_cost else None
+        if self.kind is Planner.ASTAR:
+            res = astar_search(
+                belief, pos, self.goal, corner_cutting=self.corner_cutting, cell_cost=plan_cost
+            )
+            self.expansions += res.expansions
+            return res.path
+        if self.kind is Planner.DSTAR:
+            if self._dstar is None:
+                self._dstar = DStarLite(
+                    belief, self.goal, corner_cutting=self.corner_cutting, cell_cost=plan_cost
+                )
+            else:
+                # Only what changed since the last plan; the search state is kept.
+                self._dstar.update_belief(belief)
+                if self.has_cost:
+                    self._dstar.update_cost_grid(cost)
+            res = self._dstar.search(pos)
+            self.expansions += res.expansions
+            return res.path
+        th = theta_star(belief, pos, self.goal, corner_cutting=self.corner_cutting)
+        self.expansions += th.expansions
+        if th.waypoints is None:
+            self.waypoints = None
+            return None
+        cells = drive_cells(belief, th.waypoints, corner_cutting=self.corner_cutting)
+        where = {c: i for i, c in enumerate(cells)}
+        self.waypoints = [where[w] for w in th.waypoints]
+        return cells
+
+
 def simulate(
     belief: np.ndarray,
     gt: np.ndarray,
@@ -311,13 +429,15 @@ def simulate(
     """Drive from ``start`` to ``goal`` (row, col) planning on ``belief`` (H, W) bool (True =
     obstacle; copied, not changed) while the world is ``gt`` (H, W) bool. See the module doc.
 
-    ``cell_cost`` (H, W) float >= 1 (copied, not changed): plan A* with these per-cell costs
-    (``astar(..., cell_cost=...)``, e.g. a probabilistic belief). Every cell sensed free gets
-    cost 1; replanning is triggered exactly as without costs (a believed obstacle on the path).
+    ``cell_cost`` (H, W) float >= 1 (copied, not changed): plan with these per-cell costs
+    (``astar(..., cell_cost=...)``, e.g. a probabilistic belief; D* Lite takes the same costs).
+    Every cell sensed free gets cost 1; replanning is triggered exactly as without costs (a
+    believed obstacle on the path).
 
     ValueError if the grids differ in shape, start or goal lie outside the grid or on a
-    ground-truth obstacle, or the goal is an obstacle on the belief (no plan could ever end there;
-    sample trials free on every map).
+    ground-truth obstacle, the goal is an obstacle on the belief (no plan could ever end there;
+    sample trials free on every map), or ``cell_cost`` is given with the Theta* planner (it
+    plans on obstacle grids only).
     """
     gt = np.ascontiguousarray(gt, dtype=bool)
     belief = np.array(belief, dtype=bool, copy=True, order="C")
@@ -331,19 +451,29 @@ def simulate(
     if belief[goal]:
         raise ValueError(f"goal {goal} is an obstacle on the belief map")
     has_cost = cell_cost is not None
+    if has_cost and config.planner is Planner.THETA:
+        raise ValueError(
+            "the Theta* planner cannot plan with cell costs (it plans on obstacle grids only): "
+            "use planner astar or dstar, or plan without cell_cost"
+        )
     if has_cost:
         cost = np.array(cell_cost, dtype=np.float64, copy=True, order="C")
         if cost.shape != gt.shape:
             raise ValueError(f"cell_cost shape {cost.shape} != ground-truth shape {gt.shape}")
     else:
         cost = _NO_COST
-    plan_cost = cost if has_cost else None
+    planner = _Plans(config, goal, has_cost)
+    theta = config.planner is Planner.THETA
     dr, dc, length = sensor_rays(float(config.sensor_range))
     budget = config.budget_for(gt.shape)
     discovered = np.zeros(gt.shape, dtype=bool)
+    polyline: list[Cell] = []  # Theta*: the straight-line route driven so far
+    vertex = np.zeros(0, dtype=bool)  # Theta*: which plan cells are waypoints
 
     def finish(outcome: Outcome, driven: list[Cell], replans: int, planned: int | None):
         found = np.argwhere(discovered)
+        if theta and polyline[-1] != driven[-1]:
+            polyline.append(driven[-1])
         return TrialResult(
             outcome=outcome,
             moves=len(driven) - 1,
@@ -351,18 +481,28 @@ def simulate(
             path=tuple(driven),
             discovered=tuple((int(r), int(c)) for r, c in found),
             planned_moves=planned,
+            expansions=planner.expansions,
+            polyline=tuple(polyline) if theta else None,
         )
+
+    def new_plan(plan: list[Cell]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pr = np.array([p[0] for p in plan], dtype=np.intp)
+        pc = np.array([p[1] for p in plan], dtype=np.intp)
+        is_vertex = np.zeros(len(plan), dtype=bool)
+        if theta:
+            is_vertex[planner.waypoints] = True
+        return pr, pc, is_vertex
 
     pos = start
     driven: list[Cell] = [pos]
+    polyline.append(pos)
     _sense_kernel(gt, belief, discovered, pos[0], pos[1], dr, dc, length, True, cost, has_cost)
-    plan = astar(belief, pos, goal, corner_cutting=config.corner_cutting, cell_cost=plan_cost)
+    plan = planner.plan(belief, cost, pos)
     if plan is None:
         return finish(Outcome.NO_PATH, driven, 0, None)
     planned = len(plan) - 1
     replans = 0
-    pr = np.array([p[0] for p in plan], dtype=np.intp)
-    pc = np.array([p[1] for p in plan], dtype=np.intp)
+    pr, pc, vertex = new_plan(plan)
     idx = 0  # plan[idx] is where the robot stands
     moves = 0
     while pos != goal:
@@ -377,16 +517,17 @@ def simulate(
         # Only a free -> occupied flip can block the remaining path.
         if flips and _blocked(belief, pr[idx:], pc[idx:], config.corner_cutting):
             replans += 1
-            plan = astar(
-                belief, pos, goal, corner_cutting=config.corner_cutting, cell_cost=plan_cost
-            )
+            if theta and polyline[-1] != pos:
+                polyline.append(pos)  # the robot turns here
+            plan = planner.plan(belief, cost, pos)
             if plan is None:
                 return finish(Outcome.NO_PATH, driven, replans, planned)
-            pr = np.array([p[0] for p in plan], dtype=np.intp)
-            pc = np.array([p[1] for p in plan], dtype=np.intp)
+            pr, pc, vertex = new_plan(plan)
             idx = 0
         idx += 1
         pos = (int(pr[idx]), int(pc[idx]))
         driven.append(pos)
+        if theta and vertex[idx]:
+            polyline.append(pos)
         moves += 1
     return finish(Outcome.REACHED, driven, replans, planned)

@@ -13,6 +13,12 @@ only touches there follow A*'s diagonal rule (ignored with ``corner_cutting``, r
 without). Between 8-adjacent cells it is therefore exactly A*'s move rule, and every segment of a
 Theta* path passes it.
 
+Driving an any-angle path on the grid (`drive_cells`, used by the replanning simulator): a robot
+that moves one 8-connected cell per step follows each segment through the cells the segment
+crosses (its supercover, all free on a clear segment), taking the diagonal move wherever a row
+step and a column step follow each other and A*'s move rule allows it. On open ground a segment
+from a to b then takes max(|dr|, |dc|) moves, the fewest possible; every waypoint is driven.
+
 Heuristic: Euclidean (octile overestimates straight segments). Closed cells are reopened when a
 shorter path reaches them, which keeps the length never above the 8-connected A* cost (plain
 Theta* does not promise that; the reopening rarely fires).
@@ -29,7 +35,14 @@ import numpy as np
 from planning import _theta_kernels as _tk
 from planning.astar import Cell, _check_cell, _check_grid, _padded_state
 
-__all__ = ["ThetaStarResult", "theta_star", "line_of_sight", "path_length", "warmup"]
+__all__ = [
+    "ThetaStarResult",
+    "theta_star",
+    "line_of_sight",
+    "path_length",
+    "drive_cells",
+    "warmup",
+]
 
 
 @dataclass(frozen=True)
@@ -90,6 +103,30 @@ def path_length(waypoints: Sequence[Sequence[int]]) -> float:
     return total
 
 
+def drive_cells(
+    occupied: np.ndarray, waypoints: Sequence[Sequence[int]], *, corner_cutting: bool = True
+) -> list[Cell]:
+    """The cells (start..goal, consecutive ones one legal 8-connected move apart) a grid robot
+    drives along the polyline ``waypoints`` (a `theta_star` path on ``occupied``): see the module
+    docstring. ValueError for a waypoint outside the grid or a segment without line of sight."""
+    occ = _check_grid(occupied)
+    free = np.broadcast_to(False, occ.shape)
+    pts = [_check_cell(w, "waypoint", free) for w in waypoints]
+    if not pts:
+        return []
+    state, width = _padded_state(occ)
+    flat_state = state.reshape(-1)
+    flat = np.array([(r + 1) * width + c + 1 for r, c in pts], dtype=np.int64)
+    for a, b, fa, fb in zip(pts[:-1], pts[1:], flat[:-1], flat[1:], strict=True):
+        if not _tk.line_of_sight(flat_state, width, int(fa), int(fb), bool(corner_cutting)):
+            raise ValueError(f"waypoints {a} and {b} do not see each other")
+    if occ[pts[0]]:
+        raise ValueError(f"waypoint {pts[0]} is on an obstacle")
+    cells = _tk.drive_cells(flat_state, width, flat, bool(corner_cutting))
+    r, c = np.divmod(cells, width)
+    return list(zip((r - 1).tolist(), (c - 1).tolist(), strict=True))
+
+
 def line_of_sight(
     occupied: np.ndarray, a: Sequence[int], b: Sequence[int], *, corner_cutting: bool = True
 ) -> bool:
@@ -116,3 +153,7 @@ def warmup() -> None:
     theta_star(occ, (0, 0), (3, 3))
     theta_star(occ, (0, 0), (3, 3), corner_cutting=False)
     line_of_sight(occ, (0, 0), (3, 3))
+    for cc in (True, False):
+        drive_cells(
+            occ, theta_star(occ, (0, 0), (3, 3), corner_cutting=cc).waypoints, corner_cutting=cc
+        )

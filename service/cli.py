@@ -3,6 +3,8 @@
 Each subcommand module exposes ``register(subparsers)`` which adds its parser and sets
 ``func=callable(args) -> int``. Errors a user can fix (bad paths, bad values) are raised as
 ``CliError``/``ValueError``/``FileNotFoundError`` and printed as one line, exit code 2.
+``CliError`` and the argparse helpers live in ``perception.cli_util`` (the library's subcommand
+modules must not import the service); they are re-exported here.
 """
 
 from __future__ import annotations
@@ -12,22 +14,9 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from perception.cli_util import CliError, positive_int
+
 __all__ = ["main", "CliError", "SUBCOMMAND_MODULES", "positive_int"]
-
-
-class CliError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 # Modules that provide subcommands, in the order ``imagine --help`` lists them.
@@ -37,6 +26,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "service.cli_commands",  # serve, client
     "perception.synth.cli",  # synth
     "perception.inpainting.cli",  # train, eval-inpaint, inpaint
+    "perception.inpainting.cli_export",  # export
     "perception.segmentation.cli",  # train-seg
     "perception.stereo.cli",  # eval-stereo
     "planning.cli_reproduce",  # reproduce

@@ -119,11 +119,11 @@ def find_frames(root: Path, input: Literal["auto", "stereo", "lidar"] = "auto") 
                 stem == "left" or stem.endswith("_left")
             ):
                 prefix = stem[: -len("left")]  # "NAME_", or "" for a bare left.png
-                right = next((files[prefix + "right" + e] for e in _IMAGE_EXTS
-                              if prefix + "right" + e in files), None)  # fmt: skip
-                if right is None:
+                right_file = next((files[prefix + "right" + e] for e in _IMAGE_EXTS
+                                   if prefix + "right" + e in files), None)  # fmt: skip
+                if right_file is None:
                     continue
-                f = {"left": path, "right": right, **extra}
+                f = {"left": path, "right": right_file, **extra}
                 label_names = [prefix + "labels.png"] if prefix else ["left_labels.png",
                                                                       "labels.png"]
                 label = next((files[n] for n in label_names if n in files), None)

@@ -7,7 +7,15 @@ import cv2
 import numpy as np
 
 from perception.labels import INPAINT_RGB, NUM_TRAIN, TRAIN_NAMES, TRAIN_RGB, UNKNOWN_RGB
-from perception.render import render_bev
+from perception.render import (
+    FREE_RGB,
+    GOAL_RGB,
+    OBSTACLE_RGB,
+    PATH_RGB,
+    START_RGB,
+    UNKNOWN_CELL_RGB,
+    render_bev,
+)
 from planning.belief import CellSource
 from planning.pipeline import PlanOutcome
 
@@ -20,16 +28,18 @@ _BG = (255, 255, 255)
 _TEXT = (20, 20, 20)
 # Obstacle-map colours (RGB). Free is a light cream, not white: white is the BEV panels' "to
 # inpaint" (the method's convention), and the legend must tell the two apart.
-_FREE = (250, 244, 222)
-_OBSTACLE = (40, 40, 40)
+# The obstacle-map scheme every figure shares (perception.render.OBSTACLE_MAP_RGB), plus the
+# layers only the panel draws.
+_FREE = FREE_RGB
+_OBSTACLE = OBSTACLE_RGB
 _IMAGINED = (150, 70, 160)  # an imagined cell of obstacle probability 1 (shaded by p)
 _IMAGINED_LETHAL = (80, 0, 100)  # imagined cells made walls by lethal_confidence
 _INFLATED = (150, 150, 150)  # lethal through the robot footprint
-_UNKNOWN = (200, 200, 200)
+_UNKNOWN = UNKNOWN_CELL_RGB
 _UNKNOWN_OCCUPIED = (120, 120, 120)
-_PATH = (230, 30, 30)
-_START = (0, 200, 200)  # teal: far from every class colour (vegetation and terrain are green)
-_GOAL = (30, 80, 255)
+_PATH = PATH_RGB
+_START = START_RGB  # teal: far from every class colour (vegetation and terrain are green)
+_GOAL = GOAL_RGB
 _SCALE_BAR = (0, 0, 0)
 SCALE_BAR_M = 10.0
 """Length of the scale bar drawn on the obstacle panel (metres)."""
@@ -117,6 +127,11 @@ def _legend(width: int, entries: list[tuple[tuple[int, int, int] | None, str]]) 
     return img
 
 
+def _rgb(colour: np.ndarray) -> tuple[int, int, int]:
+    r, g, b = (int(v) for v in colour)
+    return r, g, b
+
+
 def legend_entries(out: PlanOutcome) -> list[tuple[tuple[int, int, int] | None, str]]:
     """The legend, always the same entries in the same order (every class, every obstacle-map
     state), so panels of different scenes read alike; only the "unknown, planned as" entry
@@ -124,7 +139,7 @@ def legend_entries(out: PlanOutcome) -> list[tuple[tuple[int, int, int] | None, 
     as_occupied = out.unknown.value == "occupied"
     return [
         (None, "BEV:"),
-        *[(tuple(int(v) for v in TRAIN_RGB[c]), TRAIN_NAMES[c]) for c in range(1, NUM_TRAIN)],
+        *[(_rgb(TRAIN_RGB[c]), TRAIN_NAMES[c]) for c in range(1, NUM_TRAIN)],
         (INPAINT_RGB, "to inpaint"),
         (UNKNOWN_RGB, "unknown (outside the sensor's view)"),
         (None, "obstacles:"),

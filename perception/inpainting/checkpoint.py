@@ -7,7 +7,8 @@ An export (``inpaint.pt``, what ships) holds::
      "model": state_dict}
 
 Every failure names the file and, for a state dict that does not fit, the first missing,
-unexpected or mis-shaped key.
+unexpected or mis-shaped key: reading and checking are ``perception.checkpoint``'s, shared with
+the segmentation and stereo loaders; only the export format and ``widen_inputs`` are here.
 """
 
 from __future__ import annotations
@@ -18,27 +19,18 @@ from typing import Any
 import torch
 from torch import nn
 
-from perception.atomic import atomic_path
+from perception.checkpoint import (
+    extract_state_dict,
+    load_state_dict_checked,
+    read_checkpoint,
+    torch_save_atomic,
+)
 from perception.inpainting.config import InpaintConfig
 
-__all__ = [
-    "EXPORT_FORMAT",
-    "save_export",
-    "read_checkpoint",
-    "load_export",
-    "check_state_dict",
-    "torch_save_atomic",
-    "widen_inputs",
-]
+__all__ = ["EXPORT_FORMAT", "save_export", "load_export", "widen_inputs"]
 
 EXPORT_FORMAT = "imagine-inpaint"
 EXPORT_VERSION = 1
-
-
-def torch_save_atomic(obj: Any, path: str | Path) -> None:
-    """``torch.save`` to a temp file beside ``path``, then rename."""
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
 
 
 def save_export(
@@ -56,43 +48,6 @@ def save_export(
         },
         path,
     )
-
-
-def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """``torch.load(weights_only=True)`` with errors that name the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
-    try:
-        obj = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises many kinds for corrupt files
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ValueError(f"{path}: not a readable torch checkpoint ({first[:200]})") from exc
-    if not isinstance(obj, dict):
-        raise ValueError(f"{path}: checkpoint is a {type(obj).__name__}, expected a dictionary")
-    return obj
-
-
-def check_state_dict(path: str | Path, model: nn.Module, state: Any) -> None:
-    """Raise ``ValueError`` naming the file and the first key that does not fit ``model``."""
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: 'model' entry is a {type(state).__name__}, not a state dict")
-    expected = model.state_dict()
-    for key in expected:
-        if key not in state:
-            raise ValueError(f"{path}: checkpoint is missing key {key!r}")
-    for key in state:
-        if key not in expected:
-            raise ValueError(f"{path}: checkpoint has unexpected key {key!r}")
-    for key, ref in expected.items():
-        got = state[key]
-        if not isinstance(got, torch.Tensor):
-            raise ValueError(f"{path}: key {key!r} is a {type(got).__name__}, not a tensor")
-        if tuple(got.shape) != tuple(ref.shape):
-            raise ValueError(
-                f"{path}: key {key!r} has shape {tuple(got.shape)}, the model expects "
-                f"{tuple(ref.shape)}"
-            )
 
 
 def load_export(
@@ -113,8 +68,7 @@ def load_export(
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: bad config: {exc}") from exc
     model = InpaintNet(config)
-    check_state_dict(path, model, obj["model"])
-    model.load_state_dict(obj["model"])
+    load_state_dict_checked(model, extract_state_dict(obj, path, keys=("model",)), path)
     meta = obj.get("meta", {})
     return model, config, dict(meta) if isinstance(meta, dict) else {}
 

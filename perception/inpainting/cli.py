@@ -10,23 +10,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from perception.cli_util import positive_int
 from perception.inpainting.resample import POOL_RULES
-from service.cli import positive_int
+from perception.sequences import parse_sequences
 
 __all__ = ["register"]
 
 
-def _sequences(values: list[str]) -> tuple[str, ...]:
-    out = []
-    for v in values:
-        for part in v.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if not part.isdigit():
-                raise ValueError(f"sequence {part!r} is not a number")
-            out.append(f"{int(part):02d}")
-    return tuple(out)
+def _sequences(values: list[str], option: str) -> tuple[str, ...]:
+    """``nargs="+"`` words in the shared spec syntax (``13 14``, ``13,14``, ``00-09``) ->
+    sorted two-digit sequence names (``perception.sequences``)."""
+    return tuple(parse_sequences(",".join(values), option=option))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -152,9 +146,10 @@ def _run_train(args: argparse.Namespace) -> int:
         attn_hole_threshold=args.attn_hole_threshold,
         attn_source_max_hole=args.attn_source_max_hole, pool=args.pool, prior=args.prior,
     )  # fmt: skip
+    val = _sequences(args.val_sequences, "--val-sequences")
     cfg = TrainConfig(
         epochs=args.epochs, batch=args.batch, size=args.size, lr=args.lr, seed=args.seed,
-        val_sequences=_sequences(args.val_sequences), val_max=args.val_max, target=args.target,
+        val_sequences=val, val_max=args.val_max, target=args.target,
         known_weight=args.known_weight, obstacle_weight=args.obstacle_weight,
         adversarial=args.adversarial, adv_weight=args.adv_weight, model=model,
         select=args.select, init=args.init, lr_schedule=args.lr_schedule, lr_min=args.lr_min,
@@ -221,7 +216,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         write_results,
     )
 
-    files = find_pairs(args.data, _sequences(args.sequences))
+    files = find_pairs(args.data, _sequences(args.sequences, "--sequences"))
     if not files:
         raise ValueError(f"{args.data}: no pairs in sequences {' '.join(args.sequences)}")
     if args.max_pairs > 0 and len(files) > args.max_pairs:
@@ -251,7 +246,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         files, default_fills(ours), args.target, args.examples, progress=not args.no_progress
     )
     results["model"] = info
-    results["sequences"] = list(_sequences(args.sequences))
+    results["sequences"] = list(_sequences(args.sequences, "--sequences"))
     print(results_markdown(results))
     if args.out:
         write_results(args.out, results, rows)
@@ -288,7 +283,7 @@ def _run_tune_fusion(args: argparse.Namespace) -> int:
     from perception.inpainting.fusion import tune_fusion
     from perception.inpainting.infer import Inpainter
 
-    seqs = _sequences(args.sequences)
+    seqs = _sequences(args.sequences, "--sequences")
     files = find_pairs(args.data, seqs)
     if not files:
         raise ValueError(f"{args.data}: no pairs in sequences {' '.join(seqs)}")
@@ -358,7 +353,7 @@ def _parse_eval(text: str) -> tuple[str, Path, tuple[str, ...]]:
     folder, sep2, seqs = rest.rpartition(":")
     if not sep or not sep2 or not name or not folder:
         raise ValueError(f"--eval {text!r}: expected NAME=DIR:SEQ[,SEQ]")
-    return name, Path(folder), _sequences([seqs])
+    return name, Path(folder), _sequences([seqs], f"--eval {text!r}")
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:
@@ -375,7 +370,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     from perception.inpainting.data import find_pairs
     from perception.inpainting.infer import Inpainter, _file_version
 
-    seqs = _sequences(args.sequences)
+    seqs = _sequences(args.sequences, "--sequences")
     evals = [_parse_eval(t) for t in args.eval]
     if "10" in seqs:
         raise ValueError("--sequences must not include the test sequence 10")

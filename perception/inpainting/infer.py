@@ -27,8 +27,13 @@ from perception.inpainting.calibration import Calibration, load_sidecar
 from perception.inpainting.checkpoint import load_export
 from perception.inpainting.config import InpaintConfig
 from perception.inpainting.fusion import NearestFusion, fuse_nearest, fused_decision
-from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet
+from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet, encode_input
 from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
+from perception.inpainting.runtime import (
+    RUNTIMES,
+    OnnxNetwork,
+    ProbsNetwork,
+)
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
 from perception.weights_dir import WEIGHTS_DIR_ENV, weights_file
 
@@ -86,15 +91,22 @@ class Inpainter:
         version: str = "unversioned",
         precision: str = "fp32",
         channels_last: bool = True,
+        runtime: str = "torch",
+        threads: int | None = None,
     ) -> None:
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
+        if runtime == "onnx" and precision != "fp32":
+            raise ValueError("the onnx runtime runs fp32 only (precision='fp32')")
         self.device = torch.device(device)
         self.precision = precision
         self.model = model.to(self.device).eval()
-        if channels_last:
+        if channels_last and runtime == "torch":
             # Same arithmetic, faster convolutions on CPU (oneDNN prefers NHWC).
-            self.model = self.model.to(memory_format=torch.channels_last)
+            # torch's Module.to overloads omit the memory_format keyword its runtime accepts.
+            self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.config = config
         self.meta = dict(meta or {})
         self.name = name or str(self.meta.get("name", "deepfill-v1-semantic"))
@@ -105,6 +117,28 @@ class Inpainter:
         self.calibration: Calibration | None = Calibration.from_meta(self.meta)
         """Platt scaling of the imagined cells' obstacle probability (``imagine calibrate``;
         None: the network's raw probability); set None to disable."""
+        self.runtime = runtime
+        self.network: ProbsNetwork | None = None
+        """The runtime that replaces the torch network (``perception.inpainting.runtime``);
+        None: torch eager."""
+        if runtime == "onnx":
+            self.network = OnnxNetwork(model, threads=threads, meta=self.meta, version=version)
+
+    @classmethod
+    def _load_onnx(cls, path: Path, threads: int | None) -> Inpainter:
+        """An ONNX export: its graph runs the network; the torch network of the same
+        configuration is kept only as the description of the architecture (not run)."""
+        network = OnnxNetwork.from_file(path, threads=threads)
+        config = network.config
+        assert config is not None
+        version = network.version
+        inp = cls(InpaintNet(config), config, network.meta, version=version, channels_last=False)
+        inp.runtime = "onnx"
+        inp.network = network
+        side = load_sidecar(path, version)
+        if side is not None:
+            inp.calibration = side
+        return inp
 
     @classmethod
     def load(
@@ -113,21 +147,30 @@ class Inpainter:
         device: str = "cpu",
         threads: int | None = None,
         precision: str = "fp32",
+        runtime: str = "torch",
     ) -> Inpainter:
-        """Load an export or training checkpoint (``torch.load(weights_only=True)``).
+        """Load an export or training checkpoint (``torch.load(weights_only=True)``), or an
+        ONNX export (``.onnx``, ``imagine export --format onnx``; runs on ONNX Runtime).
 
         Errors name the file and the first missing, unexpected or mis-shaped key.
-        ``threads`` sets ``torch.set_num_threads`` (process-wide) when given. ``precision``
-        ``"bf16"`` runs the network under bfloat16 autocast (about 2.5x faster on CPUs with
-        AMX/AVX512-BF16; class argmax may differ on near-ties).
+        ``threads`` sets ``torch.set_num_threads`` (process-wide) when given, and the ONNX
+        runtime's intra-op threads. ``precision`` ``"bf16"`` runs the network under bfloat16
+        autocast (about 2.5x faster on CPUs with AMX/AVX512-BF16; class argmax may differ on
+        near-ties). ``runtime`` ``"onnx"`` runs the network on ONNX Runtime (exported from the
+        checkpoint on first use of each working shape; ``perception.inpainting.runtime``).
         """
         path = Path(path)
         if threads is not None:
             torch.set_num_threads(int(threads))
+        if path.suffix == ".onnx":
+            return cls._load_onnx(path, threads)
         model, config, meta = load_export(path, map_location="cpu")
         assert isinstance(model, InpaintNet)
         version = _file_version(path)
-        inp = cls(model, config, meta, device=device, version=version, precision=precision)
+        inp = cls(
+            model, config, meta, device=device, version=version, precision=precision,
+            runtime=runtime, threads=threads,
+        )
         side = load_sidecar(path, version)
         if side is not None:
             inp.calibration = side
@@ -135,7 +178,8 @@ class Inpainter:
 
     @classmethod
     def default(
-        cls, device: str = "cpu", threads: int | None = None, precision: str = "fp32"
+        cls, device: str = "cpu", threads: int | None = None, precision: str = "fp32",
+        runtime: str = "torch",
     ) -> Inpainter:
         """Load the shipped ``inpaint.pt`` (``default_weights()``)."""
         path = default_weights()
@@ -145,7 +189,9 @@ class Inpainter:
                 f"folder holding inpaint.pt, or train with 'imagine train' and copy "
                 f"RUN_DIR/inpaint.pt there)"
             )
-        return cls.load(path, device=device, threads=threads, precision=precision)
+        return cls.load(
+            path, device=device, threads=threads, precision=precision, runtime=runtime
+        )
 
     @torch.inference_mode()
     def predict_working(
@@ -158,11 +204,15 @@ class Inpainter:
         """
         c = torch.from_numpy(classes.astype(np.int64))[None].to(self.device)
         m = torch.from_numpy(mask.astype(bool))[None].to(self.device)
-        with torch.autocast(
-            self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
-        ):
-            logits = self.model(c, m).refined
-        probs = torch.softmax(logits.float(), dim=1)[0].cpu().numpy()
+        if self.network is not None:
+            x = encode_input(c, m, self.config.prior)
+            probs = self.network(x.cpu().numpy())
+        else:
+            with torch.autocast(
+                self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
+            ):
+                logits = self.model(c, m).refined
+            probs = torch.softmax(logits.float(), dim=1)[0].cpu().numpy()
         known = classes > 0
         hole = mask & ~known
         out = classes.astype(np.uint8).copy()

@@ -74,7 +74,7 @@ def block_any(flags: np.ndarray, factor: int) -> np.ndarray:
     flags = np.asarray(flags, dtype=bool)
     _check_factor(flags.shape, factor)
     h, w = flags.shape
-    return flags.reshape(h // factor, factor, w // factor, factor).any(axis=(1, 3))
+    return np.asarray(flags.reshape(h // factor, factor, w // factor, factor).any(axis=(1, 3)))
 
 
 def _block_share(flags: np.ndarray, factor: int) -> np.ndarray:

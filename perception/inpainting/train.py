@@ -125,7 +125,9 @@ class TrainConfig:
         d = dict(d)
         d["model"] = InpaintConfig.from_dict(d.get("model", {}))
         d["val_sequences"] = tuple(d.get("val_sequences", ("10",)))
-        masks = {k: tuple(v) if isinstance(v, list) else v for k, v in d.get("masks", {}).items()}
+        masks: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in d.get("masks", {}).items()
+        }
         d["masks"] = MaskConfig(**masks)
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in known})
@@ -295,7 +297,8 @@ def _build_nets(
             raise ValueError(f"--init {cfg.init}: {exc}") from exc
     model = model.to(device)
     if bf16:
-        model = model.to(memory_format=torch.channels_last)
+        # torch's Module.to overloads omit the memory_format keyword its runtime accepts.
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     betas = (0.5, 0.9) if cfg.adversarial else (0.9, 0.999)
     nets = _Nets(model, torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=betas))
     if cfg.adversarial:

@@ -69,5 +69,7 @@ def randomize(rgb: np.ndarray, rng: np.random.Generator,
         ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(out[:, :, ::-1]),
                                [cv2.IMWRITE_JPEG_QUALITY, q])
         if ok:
-            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1]
+            decoded = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            assert decoded is not None  # the JPEG was encoded just above
+            out = decoded[:, :, ::-1]
     return np.ascontiguousarray(out)

@@ -16,7 +16,7 @@ import math
 from pathlib import Path
 
 from perception.atomic import atomic_write_json
-from service.cli import positive_int
+from perception.cli_util import CliError, positive_int
 
 __all__ = ["register", "parse_size"]
 
@@ -95,16 +95,15 @@ def _even(items: list, n: int | None) -> list:
 
 
 def run_train_seg(args: argparse.Namespace) -> int:
-    from perception.dataset import parse_sequences
     from perception.segmentation.evaluate import evaluate_segmenter, sequence_pairs
     from perception.segmentation.segmenter import Segmenter, export_segmenter
     from perception.segmentation.train import TrainConfig, train
-    from service.cli import CliError
+    from perception.sequences import parse_sequences
 
     if not args.data.is_dir():
         raise CliError(f"--data {args.data}: no such directory")
     sequences = parse_sequences(args.sequences)
-    val = parse_sequences(args.val) if args.val.strip() else []
+    val = parse_sequences(args.val, option="--val") if args.val.strip() else []
     if set(sequences) & set(val):
         raise CliError(f"--val {args.val} overlaps the training --sequences {args.sequences}")
     pairs = sequence_pairs(args.data, sequences)

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from perception.checkpoint import extract_state_dict, load_checkpoint, load_state_dict_checked
+from perception.normalize import imagenet_tensor
 from perception.segmentation import mobilenetv2, resnet
 from perception.segmentation.aspp import DeepLabV3PlusHead, aspp_rates
 
@@ -41,8 +42,6 @@ __all__ = [
 
 Backbone = Literal["mobilenet", "resnet101"]
 BACKBONES: tuple[str, ...] = ("mobilenet", "resnet101")
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 # ``best_score`` is ``np.float64``: pickled as numpy's scalar reconstructor applied to a dtype.
 # numpy 1.x wrote the reconstructor as ``numpy.core.multiarray.scalar``, numpy 2 as
@@ -116,13 +115,7 @@ def load_deeplabv3plus(
 
 def normalise_image(rgb: np.ndarray) -> torch.Tensor:
     """(H,W,3) uint8 RGB -> (1,3,H,W) float32, [0,1] then ImageNet mean/std."""
-    a = np.asarray(rgb)
-    if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
-        raise ValueError(f"image must be an (H, W, 3) uint8 RGB array, got {a.dtype} {a.shape}")
-    t = torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float().div_(255.0)
-    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
-    return ((t - mean) / std)[None]
+    return imagenet_tensor(rgb, "image")[None]
 
 
 def segment(model: DeepLabV3Plus, rgb: np.ndarray) -> np.ndarray:

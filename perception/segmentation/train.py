@@ -43,11 +43,10 @@ from tqdm import tqdm
 from perception.atomic import atomic_path
 from perception.checkpoint import load_checkpoint
 from perception.labels import NUM_TRAIN, raw_to_train
+from perception.normalize import IMAGENET_MEAN, IMAGENET_STD
 from perception.segmentation.augment import randomize
 from perception.segmentation.deeplab import (
     CHECKPOINT_SAFE_GLOBALS,
-    IMAGENET_MEAN,
-    IMAGENET_STD,
     build_deeplabv3plus,
     load_deeplabv3plus,
 )

@@ -14,7 +14,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from service.cli import positive_int
+from perception.cli_util import CliError, positive_int
 
 __all__ = ["register"]
 
@@ -58,12 +58,11 @@ def run_eval_stereo(args: argparse.Namespace) -> int:
     import torch
 
     from perception.atomic import atomic_write_json, atomic_write_text
-    from perception.dataset import parse_sequences
     from perception.segmentation.segmenter import Segmenter
+    from perception.sequences import parse_sequences
     from perception.stereo.evaluate import evaluate_stereo, format_markdown
     from perception.stereo.psmnet import load_psmnet
     from perception.stereo.sgbm import SgbmConfig
-    from service.cli import CliError
 
     if not args.data.is_dir():
         raise CliError(f"--data {args.data}: no such directory")

@@ -33,19 +33,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from perception.checkpoint import extract_state_dict, load_checkpoint, load_state_dict_checked
+from perception.normalize import imagenet_tensor
 
 __all__ = [
     "PSMNet",
     "load_psmnet",
     "psmnet_disparity",
     "prepare_pair",
-    "IMAGENET_MEAN",
-    "IMAGENET_STD",
     "MIN_SIZE",
 ]
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 # The coarsest pyramid-pooling window is 64x64 at 1/4 resolution.
 MIN_SIZE = 256
 
@@ -263,16 +260,6 @@ def load_psmnet(
     return model.to(device).eval()
 
 
-def _to_tensor(rgb: np.ndarray, name: str) -> torch.Tensor:
-    a = np.asarray(rgb)
-    if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
-        raise ValueError(f"{name} must be an (H, W, 3) uint8 RGB image, got {a.dtype} {a.shape}")
-    t = torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float().div_(255.0)
-    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
-    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
-    return (t - mean) / std
-
-
 def _pad_to(n: int) -> int:
     """Smallest size >= max(n, MIN_SIZE) that is a multiple of 16."""
     return max(-(-n // 16) * 16, MIN_SIZE)
@@ -281,8 +268,8 @@ def _pad_to(n: int) -> int:
 def prepare_pair(left_rgb: np.ndarray, right_rgb: np.ndarray
                  ) -> tuple[torch.Tensor, torch.Tensor, int, int]:
     """Normalise and zero-pad a pair -> (left (1,3,H',W'), right, top_pad, right_pad)."""
-    left = _to_tensor(left_rgb, "left image")
-    right = _to_tensor(right_rgb, "right image")
+    left = imagenet_tensor(left_rgb, "left image")
+    right = imagenet_tensor(right_rgb, "right image")
     if left.shape != right.shape:
         raise ValueError(f"left and right images differ in size: {tuple(left_rgb.shape)} vs "
                          f"{tuple(right_rgb.shape)}")

@@ -91,7 +91,7 @@ class SgbmConfig:
     def create(self, channels: int = 3) -> cv2.StereoSGBM:
         """The configured ``cv2.StereoSGBM`` matcher for images with ``channels`` channels."""
         area = channels * self.block_size**2
-        return cv2.StereoSGBM_create(
+        return cv2.StereoSGBM.create(
             minDisparity=self.min_disparity,
             numDisparities=self.num_disparities,
             blockSize=self.block_size,

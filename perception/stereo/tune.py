@@ -97,8 +97,8 @@ def _table(rows: Sequence[SearchRow], top: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from perception.dataset import parse_sequences
     from perception.io import read_disparity_png, read_image
+    from perception.sequences import parse_sequences
     from perception.stereo.evaluate import stereo_frames
 
     ap = argparse.ArgumentParser(description="Grid search of SGBM settings on EPE / D1.")

@@ -152,7 +152,7 @@ class _BlockFiller:
         """Which points are free block ground (no object, gate or path) for a fence."""
         fr = self.frame
         r, c = fr.cell(pts[:, 0], pts[:, 1])
-        ok = (self.scene.occupied[r, c] == 0) & (self.keepout[r, c] == 0) & self.layers.block[r, c]
+        ok = (self.scene.placement[r, c] == 0) & (self.keepout[r, c] == 0) & self.layers.block[r, c]
         return ok
 
     def _paint(self, poly: np.ndarray, cls: int, win: tuple[int, int, np.ndarray] | None = None) -> None:
@@ -399,7 +399,7 @@ class _BlockFiller:
         drive_u = None
         if has_building and attached:
             bd = self.block_depth[sl]
-            sub_m = sub & (bd >= setback) & (bd <= setback + bdepth) & (self.scene.occupied[sl] == 0)
+            sub_m = sub & (bd >= setback) & (bd <= setback + bdepth) & (self.scene.placement[sl] == 0)
             sub_m &= ~self.passage_mask[sl]
             polys = _contour_world(sub_m, fr, (sl[1].start, sl[0].start), 1.5)
             polys = [p for p in polys if abs(_area(p)) > 25.0]
@@ -454,7 +454,7 @@ class _BlockFiller:
         # Lot lines: front hedge / fence, side and back fences.
         self._lot_lines(par, sl, sub, plabel, fence_done)
         # Yard vegetation.
-        yard = sub & (self.scene.occupied[sl] == 0) & (self.keepout[sl] == 0)
+        yard = sub & (self.scene.placement[sl] == 0) & (self.keepout[sl] == 0)
         yr, yc = np.nonzero(yard)
         ys = (yr + sl[0].start, yc + sl[1].start)
         # Shrubbery in the front garden and along the lot's street edge.

@@ -71,9 +71,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_synth(args: argparse.Namespace) -> int:
-    from perception.synth.writer import SynthConfig, generate, parse_sequences
+    from perception.sequences import parse_sequence_numbers
+    from perception.synth.writer import SynthConfig, generate
 
-    seqs = parse_sequences(args.sequences)
+    seqs = parse_sequence_numbers(args.sequences)
     if args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     if args.azimuth_steps < 16:

@@ -191,7 +191,7 @@ def marking_mesh(net: RoadNetwork, rng: np.random.Generator, size_m: float,
     q[area < 0] = q[area < 0][:, ::-1]
     m = len(q)
     v = np.concatenate([q.reshape(-1, 2), np.full((m * 4, 1), z)], 1)
-    k = np.arange(m)[:, None] * 4
-    t = np.concatenate([k + [0, 1, 2], k + [0, 2, 3]])
+    k4 = np.arange(m)[:, None] * 4
+    t = np.concatenate([k4 + [0, 1, 2], k4 + [0, 2, 3]])
     alb = np.clip(np.array([0.85, 0.85, 0.8]) * (1 + 0.05 * rng.standard_normal((len(t), 1))), 0, 1)
     return SemanticMesh(v, t, np.full(len(t), 60, np.uint16), np.zeros(len(t), np.uint16), alb)

@@ -48,13 +48,19 @@ __all__ = [
 
 
 class MeshLike(Protocol):
-    """What the sensors need from a mesh (``perception.synth.mesh.SemanticMesh`` has it)."""
+    """What the sensors need from a mesh (``perception.synth.mesh.SemanticMesh`` has it).
+    Read-only members, so a frozen dataclass satisfies it."""
 
-    vertices: np.ndarray  # (V, 3) float32, world metres
-    triangles: np.ndarray  # (T, 3) int32
-    tri_class: np.ndarray  # (T,) uint16 raw SemanticKITTI ids
-    tri_instance: np.ndarray  # (T,) uint16
-    tri_albedo: np.ndarray  # (T, 3) float32 RGB in [0, 1]
+    @property
+    def vertices(self) -> np.ndarray: ...  # (V, 3) float32, world metres
+    @property
+    def triangles(self) -> np.ndarray: ...  # (T, 3) int32
+    @property
+    def tri_class(self) -> np.ndarray: ...  # (T,) uint16 raw SemanticKITTI ids
+    @property
+    def tri_instance(self) -> np.ndarray: ...  # (T,) uint16
+    @property
+    def tri_albedo(self) -> np.ndarray: ...  # (T, 3) float32 RGB in [0, 1]
 
 
 @dataclass(frozen=True)
@@ -158,7 +164,9 @@ class MeshScene:
                 f"mesh needs (V,3) vertices and (T,3) triangles, got {v.shape}, {t.shape}"
             )
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t))
+        # The ignores on Tensor(array): Open3D's generated stub gives Tensor(np_array, dtype,
+        # device) no defaults, but the binding has them (the array's dtype, CPU:0).
+        self.scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(t))  # type: ignore[call-overload]
         self.tri_class = np.asarray(mesh.tri_class, dtype=np.uint16)
         self.tri_instance = np.asarray(mesh.tri_instance, dtype=np.uint16)
         self.tri_albedo = np.asarray(mesh.tri_albedo, dtype=np.float32)
@@ -176,7 +184,7 @@ class MeshScene:
         dirs = np.asarray(dirs, dtype=np.float32)
         origins = np.broadcast_to(np.asarray(origins, dtype=np.float32), dirs.shape)
         rays = np.ascontiguousarray(np.concatenate([origins, dirs], axis=1))
-        ans = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+        ans = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)  # type: ignore[call-overload]
         t_hit = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy().astype(np.int64)
         prim[prim == np.int64(self.scene.INVALID_ID)] = -1
@@ -189,7 +197,10 @@ class MeshScene:
         origins = np.broadcast_to(np.asarray(origins, dtype=np.float32), dirs.shape)
         rays = np.ascontiguousarray(np.concatenate([origins, dirs], axis=1))
         ans = self.scene.test_occlusions(
-            o3d.core.Tensor(rays), tnear=0.0, tfar=t_far, nthreads=self.nthreads
+            o3d.core.Tensor(rays),  # type: ignore[call-overload]  # stub lacks the defaults
+            tnear=0.0,
+            tfar=t_far,
+            nthreads=self.nthreads,
         )
         return ans.numpy().astype(bool)
 

@@ -34,6 +34,7 @@ class Footprint:
 
     def clipped(self, ceiling: float) -> np.ndarray:
         """A 'crown' outline (K, 2) of the part of the ellipsoid below ``ceiling``."""
+        assert self.centre is not None, "clipped() needs a 'crown' footprint's centre"
         cx, cy, cz = self.centre
         dz = max(cz - ceiling, 0.0)
         f = float(np.sqrt(max(1.0 - (dz / self.rz) ** 2, 0.0)))
@@ -79,6 +80,12 @@ class Scene:
         if self.occupied is None:
             self.occupied = self.frame.zeros(np.uint8)
 
+    @property
+    def placement(self) -> np.ndarray:
+        """``occupied``, known to be set once ``__post_init__`` has run."""
+        assert self.occupied is not None
+        return self.occupied
+
     def _count(self, name: str) -> None:
         self.counts[name] = self.counts.get(name, 0) + 1
 
@@ -97,7 +104,7 @@ class Scene:
             return False
         r0, c0, sub = m
         h, w = sub.shape
-        if np.any(self.occupied[r0:r0 + h, c0:c0 + w][sub]):
+        if np.any(self.placement[r0:r0 + h, c0:c0 + w][sub]):
             return False
         if allowed is not None:
             vals = allowed[r0:r0 + h, c0:c0 + w][sub]
@@ -122,10 +129,10 @@ class Scene:
         return r0, c0, sub.astype(bool)
 
     def mark(self, poly: np.ndarray) -> None:
-        self.frame.fill_polygon(self.occupied, poly, 1)
+        self.frame.fill_polygon(self.placement, poly, 1)
 
     def mark_disc(self, center: np.ndarray, radius: float) -> None:
-        self.frame.fill_disc(self.occupied, center, radius, 1)
+        self.frame.fill_disc(self.placement, center, radius, 1)
 
     def disc_free(self, center: np.ndarray, radius: float) -> bool:
         a = np.linspace(0, 2 * np.pi, 10, endpoint=False)
@@ -159,7 +166,7 @@ class Scene:
         # shows gaps in a continuous fence.
         self.footprints.append(Footprint("line", np.stack([a, b]), raw, base_z, base_z + height,
                                          max(thickness, 0.2)))  # fmt: skip
-        self.frame.draw_polyline(self.occupied, np.stack([a, b]), 1, max(thickness, 0.2))
+        self.frame.draw_polyline(self.placement, np.stack([a, b]), 1, max(thickness, 0.2))
 
     def tree(self, xy: np.ndarray, height: float, crown_r: float, base_z: float,
              conifer: bool = False,
@@ -174,7 +181,7 @@ class Scene:
         crown_h = height - crown_base
         inst = self._instance()
         trunk_top = crown_base + 0.35 * crown_h
-        self.meshes.append(cylinder(xy, base_z - 0.05, base_z + trunk_top, trunk_r, 71, inst,
+        self.meshes.append(cylinder(tuple(xy), base_z - 0.05, base_z + trunk_top, trunk_r, 71, inst,
                                     rng.uniform(0.25, 0.4) * np.array([1.0, 0.8, 0.6]),
                                     segments=6, top=False))  # fmt: skip
         g = np.array([rng.uniform(0.15, 0.35), rng.uniform(0.35, 0.6), rng.uniform(0.1, 0.25)])
@@ -211,7 +218,7 @@ class Scene:
         rng = self.rng
         r = rng.uniform(0.06, 0.12)
         grey = np.full(3, rng.uniform(0.35, 0.6), np.float32)
-        self.meshes.append(cylinder(xy, base_z - 0.05, base_z + height, r, 80, 0, grey,
+        self.meshes.append(cylinder(tuple(xy), base_z - 0.05, base_z + height, r, 80, 0, grey,
                                     segments=6))  # fmt: skip
         self.footprints.append(Footprint("disc", np.asarray(xy, np.float64)[None], 80, base_z,
                                          base_z + height, max(r, 0.12)))  # fmt: skip

@@ -123,18 +123,20 @@ def _rings(mask: np.ndarray, eps_px: float, min_area_px: float = 3.0
     contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hier is None:
         return []
-    simp = []
+    simp: list[np.ndarray | None] = []
     for c in contours:
         s = cv2.approxPolyDP(c, eps_px, True).reshape(-1, 2).astype(np.float64)
         ok = len(s) >= 3 and abs(cv2.contourArea(s.astype(np.float32))) >= min_area_px
         simp.append(s if ok else None)
     out: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}
     for i, h in enumerate(hier[0]):
-        if h[3] < 0 and simp[i] is not None:
-            out[i] = (simp[i], [])
+        ring = simp[i]
+        if h[3] < 0 and ring is not None:
+            out[i] = (ring, [])
     for i, h in enumerate(hier[0]):
-        if h[3] >= 0 and simp[i] is not None and h[3] in out:
-            out[h[3]][1].append(simp[i])
+        ring = simp[i]
+        if h[3] >= 0 and ring is not None and h[3] in out:
+            out[h[3]][1].append(ring)
     return list(out.values())
 
 
@@ -182,7 +184,7 @@ def ground_mesh(ground: np.ndarray, raised: np.ndarray, frame: RasterFrame, curb
             c = int(c)
             if c == 0:
                 continue
-            m = cv2.dilate(((ground == c) & lvl).astype(np.uint8), kernel)
+            m: np.ndarray = cv2.dilate(((ground == c) & lvl).astype(np.uint8), kernel)
             if level:
                 m &= lvl_u8
             k, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
@@ -218,13 +220,13 @@ def ground_mesh(ground: np.ndarray, raised: np.ndarray, frame: RasterFrame, curb
     if walls:
         seg = np.concatenate(walls)
         wcls = np.concatenate(wall_cls).astype(np.uint16)
-        m = len(seg)
+        n_seg = len(seg)
         lo, hi = -0.02, curb_m + 0.001
-        v = np.zeros((m, 4, 3), np.float64)
+        v = np.zeros((n_seg, 4, 3), np.float64)
         v[:, 0, :2], v[:, 1, :2], v[:, 2, :2], v[:, 3, :2] = seg[:, 0], seg[:, 1], seg[:, 1], seg[:, 0]
         v[:, :2, 2], v[:, 2:, 2] = lo, hi
-        k = np.arange(m)[:, None] * 4
-        t = np.concatenate([k + [0, 1, 2], k + [0, 2, 3]])
+        k4 = np.arange(n_seg)[:, None] * 4
+        t = np.concatenate([k4 + [0, 1, 2], k4 + [0, 2, 3]])
         tc = np.concatenate([wcls, wcls])
         alb = np.array([albedo.get(int(c), (0.6, 0.6, 0.6)) for c in tc], np.float32) * 0.85
         meshes.append(SemanticMesh(v.reshape(-1, 3), t, tc, np.zeros(len(t), np.uint16), alb))

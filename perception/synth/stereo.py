@@ -131,7 +131,7 @@ def pixel_rays_cam(cfg: StereoConfig) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _lattice(ix: np.int64, iy: np.int64, iz: np.int64, seed: np.int64) -> float:
+def _lattice(ix: np.int64, iy: np.int64, iz: np.int64, seed: int) -> float:
     h = np.uint64(ix) * np.uint64(0x9E3779B97F4A7C15)
     h ^= np.uint64(iy) * np.uint64(0xC2B2AE3D27D4EB4F)
     h ^= np.uint64(iz) * np.uint64(0x165667B19E3779F9)

@@ -180,8 +180,11 @@ def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float
     for (i, j), k in grid.items():
         if any((i + di, j + dj) in outside for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))):
             border.add(k)
-    order = rng.permutation(len(links))
-    order = [li for li in order if not (links[li][0] in border and links[li][1] in border)]
+    order = [
+        li
+        for li in rng.permutation(len(links))
+        if not (links[li][0] in border and links[li][1] in border)
+    ]
     alive = np.ones(len(links), bool)
     n_drop = int(style.drop_prob * len(links))
     dropped = 0
@@ -267,7 +270,7 @@ def _connected(n: int, links: list[tuple[int, int]]) -> bool:
             x = parent[x]
         return x
 
-    used = set()
+    used: set[int] = set()
     for a, b in links:
         parent[find(a)] = find(b)
         used.update((a, b))

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -338,6 +339,6 @@ def paint_truth(layers: GroundLayers, footprints: list[Footprint], frame: Raster
     return truth
 
 
-def with_overrides(config: WorldConfig, **kw: object) -> WorldConfig:
+def with_overrides(config: WorldConfig, **kw: Any) -> WorldConfig:
     """A copy of ``config`` with some fields replaced (validated by name)."""
     return replace(config, **kw)

@@ -80,7 +80,6 @@ __all__ = [
     "default_world",
     "generate_sequence",
     "generate",
-    "parse_sequences",
     "frame_name",
     "sequence_world",
     "sequence_speed",
@@ -446,26 +445,6 @@ def generate_sequence(
         bev_written=counts["bev"],
         seconds=time.perf_counter() - t0,
     )
-
-
-def parse_sequences(text: str) -> list[int]:
-    """``"00-10"``, ``"3"``, ``"0,2,5-7"`` -> sorted unique sequence numbers (0..99)."""
-    out: set[int] = set()
-    for part in str(text).split(","):
-        part = part.strip()
-        if not part:
-            continue
-        lo, _, hi = part.partition("-")
-        try:
-            a, b = int(lo), int(hi) if hi else int(lo)
-        except ValueError:
-            raise ValueError(f"--sequences: {part!r} is not a number or range like 00-10") from None
-        if not 0 <= a <= b <= 99:
-            raise ValueError(f"--sequences: {part!r} must be a range within 00-99")
-        out.update(range(a, b + 1))
-    if not out:
-        raise ValueError("--sequences: no sequence given")
-    return sorted(out)
 
 
 def _worker(

@@ -12,8 +12,7 @@ import numpy as np
 
 from perception.atomic import atomic_write_text
 from perception.inpainting.evaluate import example_grid, results_markdown
-from perception.labels import OBSTACLE_TRAIN
-from perception.render import render_bev, write_png
+from perception.render import obstacle_rgb, render_bev, write_png
 from planning.evaluate import MapSummary, Stat, draw_paths, markdown_table
 from planning.results.stats import fmt_ci
 from planning.results.study import ARGMAX, BASELINE, COLUMNS, GT, OURS
@@ -44,20 +43,6 @@ FIG4_COLUMNS_STEREO = ("lidar input", "inpainted", "stereo input", "inpainted", 
 FIG5_COLUMNS = (BASELINE, OURS, ARGMAX, GT)
 _MODE_TITLE = {"fixed": "fixed start", "random": "random start", "both": "both start modes"}
 
-_OBST_RGB = (40, 40, 40)
-_FREE_RGB = (255, 255, 255)
-_UNKNOWN_RGB = (100, 100, 100)
-
-
-def obstacle_rgb(classes: np.ndarray) -> np.ndarray:
-    """Train ids (H, W) -> RGB (H, W, 3): obstacles dark, free white, unknown (0) grey."""
-    classes = np.asarray(classes)
-    img = np.empty((*classes.shape, 3), np.uint8)
-    img[:] = _UNKNOWN_RGB
-    img[classes > 0] = _FREE_RGB
-    img[OBSTACLE_TRAIN[classes.astype(np.intp)]] = _OBST_RGB
-    return img
-
 
 def figure4_rows(
     classes: np.ndarray,
@@ -81,8 +66,10 @@ def figure4_rows(
 
 
 def _result(drive: Mapping) -> TrialResult:
-    path = tuple(map(tuple, np.asarray(drive["path"], np.int64).reshape(-1, 2).tolist()))
-    disc = tuple(map(tuple, np.asarray(drive["discovered"], np.int64).reshape(-1, 2).tolist()))
+    path = tuple((r, c) for r, c in np.asarray(drive["path"], np.int64).reshape(-1, 2).tolist())
+    disc = tuple(
+        (r, c) for r, c in np.asarray(drive["discovered"], np.int64).reshape(-1, 2).tolist()
+    )
     return TrialResult(Outcome(drive["outcome"]), int(drive["moves"]), int(drive["replans"]),
                        path, discovered=disc)
 
@@ -225,10 +212,9 @@ def _planning_md(p: Mapping, title: str, targets_title: str) -> list[str]:
     return lines + ["", "A target is met when it holds for both start modes.", ""]
 
 
-def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
-    """The ``## Reproduction`` section from a results document (``reproduce``'s return)."""
+def _intro_md(doc: Mapping) -> list[str]:
+    """Command, data, protocol and what each column is."""
     s = doc["settings"]
-    lid = doc["planning"]["lidar"]
     grid = doc["planning_grid"]
     t = doc["timing_s"]
     lines = [HEADING, ""]
@@ -261,6 +247,13 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
         "imagined obstacles as walls (the method's column), `nearest` = nearest-label fill "
         "(walls), `GT`.",
         "",
+    ]
+    return lines
+
+
+def _inpainting_md(doc: Mapping) -> list[str]:
+    """Inpainting scores inside the mask, lidar and (when run) stereo input."""
+    lines = [
         "### Inpainting (lidar input)",
         "",
         "Scores in percent inside the inpaint mask (the method's mIoU) against the voxel target; "
@@ -284,8 +277,14 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
         if "world" in stereo_scores:
             lines += ["Against the complete world truth (`target_world`):", "",
                       results_markdown(stereo_scores["world"])]
+    return lines
+
+
+def _scenes_md(doc: Mapping) -> list[str]:
+    """How the planning scenes were chosen, and the aggregate planning tables."""
+    lid = doc["planning"]["lidar"]
     sc = lid["scenes"]
-    lines += [
+    lines = [
         "### Planning: scenes",
         "",
         f"Rule: the {doc['test']['pairs']} test frames sorted by difficulty (the share of the "
@@ -316,7 +315,14 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
         ]
         lines += _planning_md(st, "#### Stereo: aggregate", "#### Stereo: targets")
 
-    lines += ["### Per-scene tables (the method's Table 1)", "",
+    return lines
+
+
+def _per_scene_md(doc: Mapping) -> list[str]:
+    """The method's Table 1 for each showcase scene and start mode."""
+    lid = doc["planning"]["lidar"]
+    sc = lid["scenes"]
+    lines = ["### Per-scene tables (the method's Table 1)", "",
               "Each column over its own trials, as the method reports: mean (std) over the trials "
               "that reached the goal.", ""]
     frames = {x["sequence"] + "_" + x["frame"]: x for x in sc}
@@ -327,9 +333,15 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
                      f"{frames[key]['difficulty']:.3f}), {_MODE_TITLE[mode]}")
             lines += [markdown_table(summ, title).replace("### ", "#### ", 1)]
 
+    return lines
+
+
+def _trust_md(doc: Mapping) -> list[str]:
+    """The trust-aware cost model and its search on training scenes."""
+    s = doc["settings"]
     lam = doc["lambda"]
     lethal = s.get("lethal_p")
-    lines += [
+    lines = [
         "### Trust-aware planning",
         "",
         "Ours (`inpainted`): observed obstacles are lethal"
@@ -357,8 +369,13 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
             "",
         ]
 
+    return lines
+
+
+def _figures_md(doc: Mapping, img_prefix: str) -> list[str]:
+    """Figures 4 and 5 with their captions."""
     figs = doc["figures"]
-    lines += ["### Figures", ""]
+    lines = ["### Figures", ""]
     if "fig4" in figs:
         cols = ("lidar input (white: inpaint mask) | inpainted | stereo input | inpainted | "
                 "ground truth the robot drives over" if figs.get("fig4_stereo") else
@@ -368,7 +385,7 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
             f"![Figure 4]({img_prefix}/{figs['fig4']})",
             "",
             f"Figure 4 layout: columns {cols}; rows per scene (easy, medium, hard): semantic, "
-            "then obstacles (dark obstacle, white free, grey unknown).",
+            "then obstacles (dark obstacle, cream free, light grey unknown).",
             "",
         ]
     if "fig5" in figs:
@@ -378,16 +395,37 @@ def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
             "Figure 5: one fixed-start trial per showcase scene (the trial reached on every "
             "map whose baseline drive is longest relative to the GT drive), driven on the "
             "input, inpainted (trust-aware: only its lethal cells are drawn), argmax and GT "
-            "beliefs: blue the driven path, red the "
-            "obstacles discovered while driving, green the start, magenta the goal.",
+            "beliefs: red the driven path (orange where it failed), magenta the "
+            "obstacles discovered while driving, teal the start, blue the goal.",
             "",
         ]
-    lines += ["### Timing", "", "| stage | seconds |", "|---|---:|"]
+    return lines
+
+
+def _timing_md(doc: Mapping) -> list[str]:
+    """Stage timings and the one-hour target."""
+    s = doc["settings"]
+    t = doc["timing_s"]
+    lines = ["### Timing", "", "| stage | seconds |", "|---|---:|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in t.items()]
     if not doc.get("quick"):
         lines += ["", f"Target: a full run under an hour on this machine: "
                   f"{_met(t['total'] < 3600)} ({t['total'] / 60:.1f} min, "
                   f"{s['jobs']} worker processes)."]
+    return lines
+
+
+def section_markdown(doc: Mapping, img_prefix: str = "img") -> str:
+    """The ``## Reproduction`` section from a results document (``reproduce``'s return)."""
+    lines = [
+        *_intro_md(doc),
+        *_inpainting_md(doc),
+        *_scenes_md(doc),
+        *_per_scene_md(doc),
+        *_trust_md(doc),
+        *_figures_md(doc, img_prefix),
+        *_timing_md(doc),
+    ]
     return "\n".join(lines).rstrip() + "\n"
 
 

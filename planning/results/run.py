@@ -34,7 +34,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -292,7 +292,9 @@ def _inpainting_scores(
         seconds.append(dt)
     fills = default_fills(_Lookup(table))
     scores: dict[str, Any] = {}
-    targets = ["voxel"] + (["world"] if all(_has_world(p) for p in files) else [])
+    targets: list[Literal["voxel", "world"]] = ["voxel"]
+    if all(_has_world(p) for p in files):
+        targets.append("world")
     for target in targets:
         scores[target], _ = evaluate_pairs(files, fills, target, examples=0, progress=False)
         # The fill only looked its answer up: report the network's own time per pair.
@@ -348,7 +350,7 @@ def _lambda_search(
     per_scene = dict(_pool_map(run_lambda_scene, ((f.key, make(f)) for f in chosen), cfg.jobs,
                                len(chosen), "lambda search", cfg.progress))
     scores = [dict(per_scene[f.key]["scores"].items()) for f in chosen]
-    best, means = choose_lambda(scores)  # type: ignore[arg-type]
+    best, means = choose_lambda(scores)
     result = {
         "chosen": best,
         "source": "search on training scenes",
@@ -494,9 +496,9 @@ def _stereo_study(
 def _figures(
     cfg: ReproConfig, selected: list[Frame], docs: dict[str, dict], cache: InpaintCache,
     lam: str, img_dir: Path, stereo: dict[str, Frame],
-) -> dict[str, str]:
+) -> dict[str, str | bool]:
     """Figure 4 and Figure 5 for the showcase scenes -> {figure: file name}. Figure 4 gets the
-    stereo columns when every showcase scene has a stereo pair."""
+    stereo columns when every showcase scene has a stereo pair (``fig4_stereo``: whether)."""
     shows = showcase(selected)
     with_stereo = bool(stereo) and all(f.key in stereo for f in shows.values())
     prob = cfg.trust_of(lam)
@@ -514,7 +516,7 @@ def _figures(
         fig4_rows += report.figure4_rows(inp, mask, done, gt_classes, extra)
         maps = build_maps(inp, mask, done, p, gt_classes, prob, cfg.plan_factor)
         fig5_rows.append(report.figure5_row(maps.beliefs, docs[f.key]["figure"]))
-    out: dict[str, str] = {}
+    out: dict[str, str | bool] = {}
     if fig4_rows:
         cols = report.FIG4_COLUMNS_STEREO if with_stereo else report.FIG4_COLUMNS
         report.write_figure(img_dir / report.FIG4, fig4_rows, cols)

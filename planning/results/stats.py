@@ -130,10 +130,10 @@ def aggregate(
     counts = np.zeros((len(scenes), len(cols), 4))
     for i, rec in enumerate(scenes):
         for j, c in enumerate(cols):
-            out = np.asarray(rec[c]["outcome"])
+            outcome = np.asarray(rec[c]["outcome"])
             rp = np.asarray(rec[c]["replans"], float)
-            counts[i, j] = [(out == "reached").sum(), out.size, (out == "no_path").sum(),
-                            rp[out == "no_path"].sum()]
+            counts[i, j] = [(outcome == "reached").sum(), outcome.size,
+                            (outcome == "no_path").sum(), rp[outcome == "no_path"].sum()]
     rng = np.random.default_rng(seed)
     n = len(steps)
     idx = rng.integers(0, n, size=(boot, n)) if n else np.zeros((boot, 0), int)

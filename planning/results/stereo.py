@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from perception.atomic import atomic_save_npz
 from perception.bev import BevConfig
-from perception.grid import GridSpec
+from perception.grid import DEFAULT_GRID, GridSpec
 from perception.inpainting.data import pair_meta
 from planning.results.scenes import Frame, difficulty
 
@@ -78,7 +78,7 @@ def build_stereo_pairs(
     their own difficulty, in the order given; frames skipped for want of images, as lines)."""
     from perception.geometry import GeometryConfig
     from perception.io import Sequence, read_image
-    from perception.pipeline import stereo_to_bev
+    from perception.pipeline import LabelSource, stereo_to_bev
 
     labeller = None
     if src.labels == "segmenter":
@@ -124,6 +124,7 @@ def build_stereo_pairs(
             skipped.append(f"{f.key}: {missing[0]} missing")
             continue
         left, right = read_image(left_p), read_image(right_p)
+        labels: LabelSource
         if src.labels == "oracle":
             labels = read_semantic(sem_p)
         else:
@@ -131,12 +132,10 @@ def build_stereo_pairs(
                 labeller = Segmenter.load(seg_file)
             labels = labeller
         meta = pair_meta(f.path)
-        grid = GridSpec.from_dict(meta["grid"]) if "grid" in meta else None
+        grid = GridSpec.from_dict(meta["grid"]) if "grid" in meta else DEFAULT_GRID
         bev_cfg = BevConfig(**meta["bev_config"]) if "bev_config" in meta else BevConfig()
-        kwargs = {"grid": grid} if grid is not None else {}
-        bev = stereo_to_bev(left, right, seq.calib, disparity="sgbm", labels=labels,
-                            config=bev_cfg, geometry=GeometryConfig() if src.geometry else None,
-                            **kwargs)
+        bev = stereo_to_bev(left, right, seq.calib, disparity="sgbm", labels=labels, grid=grid,
+                            config=bev_cfg, geometry=GeometryConfig() if src.geometry else None)
         with np.load(f.path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k in ("target", "target_world")}
         if bev.classes.shape != arrays["target"].shape:

@@ -238,7 +238,7 @@ def run_lambda_scene(job: LambdaJob) -> dict:
             simulate(blocked, job.gt, tr.start, tr.goal, job.config, cell_cost=cost)
             for ts in sets for tr in ts.trials
         ]
-    scores = lambda_score(results)  # type: ignore[arg-type]
+    scores = lambda_score(results)
 
     def mean_replans(rs: list[TrialResult]) -> float | None:
         ok = [r.replans for r in rs if r.reached]

@@ -14,7 +14,6 @@ from perception.bev import BevConfig, scan_to_bev, voxels_to_bev
 from perception.dataset import (
     build_dataset,
     grid_for_resolution,
-    parse_sequences,
     read_pair,
 )
 from perception.grid import DEFAULT_GRID
@@ -31,6 +30,7 @@ from perception.io import (
 )
 from perception.labels import raw_to_train
 from perception.render import read_bev_png
+from perception.sequences import parse_sequences
 from tests.perception.test_io import seq00_calib
 
 IMG = (1241, 376)

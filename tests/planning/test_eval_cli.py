@@ -53,11 +53,11 @@ def test_draw_paths_marks_discoveries_and_paths() -> None:
     img = draw_paths(belief, [res], trials, min_size=300)
     k = 10  # 300 / 30
     assert img.shape == (200, 300, 3)
-    assert tuple(img[5 * k + k // 2, 5 * k + 1]) == (60, 60, 60)  # belief obstacle
-    assert tuple(img[15 * k + 1, 20 * k + 1]) == (220, 30, 30)  # discovered: red
-    assert tuple(img[18 * k, 28 * k]) == (255, 255, 255)  # free
+    assert tuple(img[5 * k + k // 2, 5 * k + 1]) == (40, 40, 40)  # belief obstacle
+    assert tuple(img[15 * k + 1, 20 * k + 1]) == (200, 0, 200)  # discovered: magenta
+    assert tuple(img[18 * k, 28 * k]) == (250, 244, 222)  # free: cream, as in the service panel
     mid = img[10 * k + k // 2, int(7.5 * k)]
-    assert mid[2] > 150 and mid[0] < 100  # the path: blue
+    assert mid[0] > 150 and mid[2] < 100  # the path: red
 
 
 def test_demo_scene_is_deterministic_and_sensible() -> None:

@@ -11,7 +11,6 @@ import pytest
 from fastapi.testclient import TestClient
 
 from perception.errors import InputError, ModelUnavailable, UnsupportedInput
-from perception.grid import DEFAULT_GRID as G
 from perception.io.decode import check_image_header, decode_scan
 from planning.pipeline import BevInput, Models, PlanQuery, UnknownMode, plan
 from service import request as request_module

@@ -24,6 +24,7 @@ from perception.io import (
     velo_poses,
 )
 from perception.render import read_bev_png
+from perception.sequences import parse_sequence_numbers as parse_sequences
 from perception.synth.lidar import LidarConfig, MeshScene, simulate_scan
 from perception.synth.stereo import StereoConfig, kitti_calib, render_stereo
 from perception.synth.voxels import VoxelGTConfig, to_world_scan, voxel_ground_truth, window_frames
@@ -31,7 +32,6 @@ from perception.synth.writer import (
     SynthConfig,
     generate,
     generate_sequence,
-    parse_sequences,
     preset_for_sequence,
     read_manifest,
     sequence_rng,
