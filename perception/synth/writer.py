@@ -309,6 +309,148 @@ def read_manifest(seq_dir: str | Path) -> tuple[SynthConfig, dict[str, Any]]:
     return SynthConfig.from_json(manifest["config"]), manifest
 
 
+def _write_sequence_files(
+    seq_dir: Path, seq: int, cfg: SynthConfig, make_world: MakeWorld
+) -> tuple[Any, np.ndarray, Any, str]:
+    """Check the manifest, build the world, write calib / poses / times -> (world, poses
+    (n, 4, 4) velodyne-to-world, calib, preset)."""
+    preset = preset_for_sequence(seq, cfg.preset)
+    n = cfg.frames_per_sequence
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "sequence": seq,
+        "preset": preset,
+        "speed_mps": sequence_speed(cfg, seq),
+        "world_size_m": cfg.world_size_for(),
+        "config": cfg.to_json(),
+    }
+    _check_manifest(seq_dir / "synth.json", manifest)
+    world, poses = sequence_world(cfg, seq, make_world)
+    calib = kitti_calib(cfg.camera)
+    write_calib(seq_dir / "calib.txt", calib)
+    write_poses(seq_dir / "poses.txt", cam_poses_from_velo(np.linalg.inv(poses[0]) @ poses, calib))
+    write_times(seq_dir / "times.txt", np.arange(n) * cfg.dt)
+    return world, poses, calib, preset
+
+
+@dataclass
+class _VoxelPlan:
+    """Which scans each pending voxel frame aggregates, and when each can be written.
+
+    windows: voxel frame -> its scan frames; needed_by: scan frame -> voxel frames still
+    needing it (its world scan is cached until this empties); ready_at: scan frame -> voxel
+    frames whose window ends there."""
+
+    windows: dict[int, np.ndarray]
+    needed_by: dict[int, set[int]]
+    ready_at: dict[int, list[int]]
+
+    @classmethod
+    def of(cls, pending: list[int], positions: np.ndarray, vcfg: Any) -> _VoxelPlan:
+        windows = {v: window_frames(positions, v, vcfg) for v in pending}
+        needed_by: dict[int, set[int]] = {}
+        ready_at: dict[int, list[int]] = {}
+        for v, frames in windows.items():
+            for f in frames:
+                needed_by.setdefault(int(f), set()).add(v)
+            ready_at.setdefault(int(frames.max()), []).append(v)
+        return cls(windows, needed_by, ready_at)
+
+
+class _SequenceWriter:
+    """The per-frame outputs of one sequence (scan, stereo, BEV truth, voxel truth), each
+    skipped when already on disk; the ray-casting scene is built only if something needs it."""
+
+    def __init__(
+        self, paths: _Paths, seq: int, cfg: SynthConfig, world: Any, poses: np.ndarray,
+        calib: Any, nthreads: int,
+    ) -> None:
+        self.paths, self.seq, self.cfg = paths, seq, cfg
+        self.world, self.poses, self.calib, self.nthreads = world, poses, calib, nthreads
+        vcfg = cfg.voxel
+        n = cfg.frames_per_sequence
+        voxel_frames = range(0, n, vcfg.every)
+        self.stereo_frames = (
+            set(range(n) if cfg.stereo_every_frame else voxel_frames) if cfg.stereo else set()
+        )
+        pending = [v for v in voxel_frames if not _done(paths.voxels(v))]
+        self.plan = _VoxelPlan.of(pending, poses[:, :3, 3], vcfg)
+        self._scene: MeshScene | None = None
+        self._directions: np.ndarray | None = None
+        self.cache: dict[int, WorldScan] = {}  # scan frame -> its points in the world frame
+        self.current: dict[int, np.ndarray] = {}  # voxel frame -> its own scan's points
+        self.counts = {"scan": 0, "vox": 0, "stereo": 0, "bev": 0}
+
+    def scene(self) -> MeshScene:
+        if self._scene is None:
+            self._scene = MeshScene(self.world.mesh, nthreads=self.nthreads)
+        return self._scene
+
+    def scan(self, f: int) -> None:
+        """Write scan ``f`` (or read it back when a pending voxel frame needs it)."""
+        scan_paths = self.paths.scan(f)
+        needed = f in self.plan.needed_by
+        if _done(scan_paths) and not needed:
+            return
+        if _done(scan_paths):
+            points = read_scan(scan_paths[0])
+            labels = read_labels(scan_paths[1], len(points))
+        else:
+            if self._directions is None:
+                self._directions = ray_directions(self.cfg.lidar)
+            rng = sequence_rng(self.cfg.seed, self.seq, _STREAM_LIDAR, f)
+            scan = simulate_scan(self.scene(), self.poses[f], self.cfg.lidar, rng,
+                                 self._directions)
+            points, labels = scan.points, scan.labels
+            write_scan(scan_paths[0], points)
+            write_labels(scan_paths[1], labels)
+            self.counts["scan"] += 1
+        if needed:
+            self.cache[f] = to_world_scan(points, labels, self.poses[f], self.cfg.voxel)
+            if f in self.plan.windows:
+                self.current[f] = points
+
+    def stereo(self, f: int) -> None:
+        if f not in self.stereo_frames or _done(self.paths.stereo(f)):
+            return
+        rng = sequence_rng(self.cfg.seed, self.seq, _STREAM_CAMERA, f)
+        frame = render_stereo(self.scene(), self.poses[f], self.cfg.camera, rng, self.calib)
+        left, right, disp, sem = self.paths.stereo(f)
+        write_image(left, frame.left)
+        write_image(right, frame.right)
+        _write_png16(disp, disparity_to_png16(frame.disparity))
+        _write_png16(sem, frame.semantic)
+        self.counts["stereo"] += 1
+
+    def bev(self, f: int) -> None:
+        if f % self.cfg.voxel.every or _done(self.paths.bev(f)):
+            return
+        classes = np.asarray(self.world.truth_bev(self.poses[f], self.cfg.bev_grid), np.uint8)
+        npz, png = self.paths.bev(f)
+        atomic_save_npz(npz, classes=classes)
+        write_png(png, render_bev(classes))
+        self.counts["bev"] += 1
+
+    def voxels_ready_at(self, f: int) -> None:
+        """Write the voxel truth of every frame whose window ends at scan ``f``, then drop the
+        cached scans no pending voxel frame needs any more."""
+        plan = self.plan
+        for v in plan.ready_at.get(f, []):
+            scans = [self.cache[int(j)] for j in plan.windows[v]]
+            gt = voxel_ground_truth(self.current.pop(v), self.poses[v], scans, self.cfg.voxel)
+            vbin, vlabel, vinvalid, voccluded = self.paths.voxels(v)
+            write_voxel_bits(vbin, gt.bin)
+            write_voxel_labels(vlabel, gt.label)
+            write_voxel_bits(vinvalid, gt.invalid)
+            write_voxel_bits(voccluded, gt.occluded)
+            self.counts["vox"] += 1
+            for j in plan.windows[v]:
+                users = plan.needed_by[int(j)]
+                users.discard(v)
+                if not users:
+                    self.cache.pop(int(j), None)
+
+
 def generate_sequence(
     out: str | Path,
     seq: int,
@@ -322,127 +464,25 @@ def generate_sequence(
     t0 = time.perf_counter()
     seq_dir = Path(out) / "sequences" / f"{seq:02d}"
     seq_dir.mkdir(parents=True, exist_ok=True)
-    paths = _Paths(seq_dir)
-    preset = preset_for_sequence(seq, cfg.preset)
+    world, poses, calib, preset = _write_sequence_files(seq_dir, seq, cfg, make_world)
+    writer = _SequenceWriter(_Paths(seq_dir), seq, cfg, world, poses, calib, nthreads)
     n = cfg.frames_per_sequence
-    speed = sequence_speed(cfg, seq)
-    manifest = {
-        "format_version": FORMAT_VERSION,
-        "sequence": seq,
-        "preset": preset,
-        "speed_mps": speed,
-        "world_size_m": cfg.world_size_for(),
-        "config": cfg.to_json(),
-    }
-    _check_manifest(seq_dir / "synth.json", manifest)
-
-    world, poses = sequence_world(cfg, seq, make_world)
-    calib = kitti_calib(cfg.camera)
-    write_calib(seq_dir / "calib.txt", calib)
-    write_poses(seq_dir / "poses.txt", cam_poses_from_velo(np.linalg.inv(poses[0]) @ poses, calib))
-    write_times(seq_dir / "times.txt", np.arange(n) * cfg.dt)
-
-    vcfg = cfg.voxel
-    voxel_frames = range(0, n, vcfg.every)
-    stereo_frames = (
-        set(range(n) if cfg.stereo_every_frame else voxel_frames) if cfg.stereo else set()
-    )
-    pending_vox = [v for v in voxel_frames if not _done(paths.voxels(v))]
-    positions = poses[:, :3, 3]
-    windows = {v: window_frames(positions, v, vcfg) for v in pending_vox}
-    needed_by: dict[int, set[int]] = {}
-    for v, frames in windows.items():
-        for f in frames:
-            needed_by.setdefault(int(f), set()).add(v)
-    ready_at: dict[int, list[int]] = {}
-    for v, frames in windows.items():
-        ready_at.setdefault(int(frames.max()), []).append(v)
-
-    scene: MeshScene | None = None
-    directions: np.ndarray | None = None
-    cache: dict[int, WorldScan] = {}
-    current: dict[int, np.ndarray] = {}
-    counts = {"scan": 0, "vox": 0, "stereo": 0, "bev": 0}
-
-    def get_scene() -> MeshScene:
-        nonlocal scene
-        if scene is None:
-            scene = MeshScene(world.mesh, nthreads=nthreads)
-        return scene
-
     for f in range(n):
-        scan_paths = paths.scan(f)
-        if not _done(scan_paths) or f in needed_by:
-            if _done(scan_paths):
-                points = read_scan(scan_paths[0])
-                labels = read_labels(scan_paths[1], len(points))
-            else:
-                if directions is None:
-                    directions = ray_directions(cfg.lidar)
-                scan = simulate_scan(
-                    get_scene(),
-                    poses[f],
-                    cfg.lidar,
-                    sequence_rng(cfg.seed, seq, _STREAM_LIDAR, f),
-                    directions,
-                )
-                points, labels = scan.points, scan.labels
-                write_scan(scan_paths[0], points)
-                write_labels(scan_paths[1], labels)
-                counts["scan"] += 1
-            if f in needed_by:
-                cache[f] = to_world_scan(points, labels, poses[f], vcfg)
-                if f in windows:
-                    current[f] = points
-
-        if f in stereo_frames and not _done(paths.stereo(f)):
-            frame = render_stereo(
-                get_scene(),
-                poses[f],
-                cfg.camera,
-                sequence_rng(cfg.seed, seq, _STREAM_CAMERA, f),
-                calib,
-            )
-            left, right, disp, sem = paths.stereo(f)
-            write_image(left, frame.left)
-            write_image(right, frame.right)
-            _write_png16(disp, disparity_to_png16(frame.disparity))
-            _write_png16(sem, frame.semantic)
-            counts["stereo"] += 1
-
-        if f % vcfg.every == 0 and not _done(paths.bev(f)):
-            classes = np.asarray(world.truth_bev(poses[f], cfg.bev_grid), dtype=np.uint8)
-            npz, png = paths.bev(f)
-            atomic_save_npz(npz, classes=classes)
-            write_png(png, render_bev(classes))
-            counts["bev"] += 1
-
-        for v in ready_at.get(f, []):
-            gt = voxel_ground_truth(
-                current.pop(v), poses[v], [cache[int(j)] for j in windows[v]], vcfg
-            )
-            vbin, vlabel, vinvalid, voccluded = paths.voxels(v)
-            write_voxel_bits(vbin, gt.bin)
-            write_voxel_labels(vlabel, gt.label)
-            write_voxel_bits(vinvalid, gt.invalid)
-            write_voxel_bits(voccluded, gt.occluded)
-            counts["vox"] += 1
-            for j in windows[v]:
-                users = needed_by[int(j)]
-                users.discard(v)
-                if not users:
-                    cache.pop(int(j), None)
+        writer.scan(f)
+        writer.stereo(f)
+        writer.bev(f)
+        writer.voxels_ready_at(f)
         if progress is not None:
             progress(1)
-
+    c = writer.counts
     return SequenceReport(
         sequence=seq,
         preset=preset,
         frames=n,
-        scans_written=counts["scan"],
-        voxel_frames_written=counts["vox"],
-        stereo_written=counts["stereo"],
-        bev_written=counts["bev"],
+        scans_written=c["scan"],
+        voxel_frames_written=c["vox"],
+        stereo_written=c["stereo"],
+        bev_written=c["bev"],
         seconds=time.perf_counter() - t0,
     )
 
