@@ -23,6 +23,7 @@ from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import NotRequired, TypedDict
 
 import numpy as np
 from tqdm import tqdm
@@ -68,6 +69,16 @@ def grid_for_resolution(resolution: float, base: GridSpec = DEFAULT_GRID) -> Gri
     return GridSpec(base.x_min, base.x_max, base.y_min, base.y_max, float(resolution))
 
 
+class PairArrays(TypedDict):
+    """`Pair.arrays`: the npz keys of a pair file."""
+
+    input: np.ndarray
+    mask: np.ndarray
+    target: np.ndarray
+    meta: np.ndarray
+    target_world: NotRequired[np.ndarray]
+
+
 @dataclass(frozen=True, eq=False)
 class Pair:
     """One training pair (arrays (H, W)); ``target_world`` only for synthetic sequences."""
@@ -78,8 +89,8 @@ class Pair:
     meta: dict
     target_world: np.ndarray | None = None
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        d = {
+    def arrays(self) -> PairArrays:
+        d: PairArrays = {
             "input": self.input.astype(np.uint8),
             "mask": self.mask.astype(bool),
             "target": self.target.astype(np.uint8),

@@ -68,7 +68,7 @@ TOL_REL = 1e-10
 # the private option numba uses for its own allocation-free helpers): every call between
 # compiled functions otherwise increfs and decrefs each array argument atomically, which took a
 # third of the search time (perf) and made an expansion ~4x slower than A*'s single-function loop.
-_NO_NRT = {"cache": True, "_nrt": False}
+# numba's stub lists only the public options, hence the narrow ignores on those decorators.
 
 
 @njit(cache=True, inline="always")
@@ -112,7 +112,7 @@ def _h(start: int, u: int, width: int, h_scale: float) -> float:
     return _heuristic(HEURISTIC_OCTILE, h_scale, ur - sr, (u - ur * width) - (start - sr * width))
 
 
-@njit(**_NO_NRT)
+@njit(cache=True, _nrt=False)  # type: ignore[call-overload]  # stub lacks _nrt
 def _sift_up(hk1, hk2, hnode, pos, i, k1, k2, node):  # pragma: no cover - compiled
     while i > 0:
         p = (i - 1) >> 2  # parent slot for ARITY == 4
@@ -130,7 +130,7 @@ def _sift_up(hk1, hk2, hnode, pos, i, k1, k2, node):  # pragma: no cover - compi
     pos[node] = i
 
 
-@njit(**_NO_NRT)
+@njit(cache=True, _nrt=False)  # type: ignore[call-overload]  # stub lacks _nrt
 def _sift_down(hk1, hk2, hnode, pos, i, k1, k2, node, size):  # pragma: no cover - compiled
     while True:
         first = ARITY * i + 1
@@ -159,7 +159,7 @@ def _sift_down(hk1, hk2, hnode, pos, i, k1, k2, node, size):  # pragma: no cover
     pos[node] = i
 
 
-@njit(**_NO_NRT)
+@njit(cache=True, _nrt=False)  # type: ignore[call-overload]  # stub lacks _nrt
 def _place(hk1, hk2, hnode, pos, i, k1, k2, node, size):  # pragma: no cover - compiled
     """Put `node` with key (k1, k2) into slot `i` (free or its own) and restore heap order."""
     if i > 0 and _key_less(k1, k2, hk1[(i - 1) >> 2], hk2[(i - 1) >> 2]):
@@ -168,7 +168,7 @@ def _place(hk1, hk2, hnode, pos, i, k1, k2, node, size):  # pragma: no cover - c
         _sift_down(hk1, hk2, hnode, pos, i, k1, k2, node, size)
 
 
-@njit(**_NO_NRT)
+@njit(cache=True, _nrt=False)  # type: ignore[call-overload]  # stub lacks _nrt
 def _remove(hk1, hk2, hnode, pos, u, size):  # pragma: no cover - compiled
     i = pos[u]
     pos[u] = NOT_IN_HEAP
@@ -190,7 +190,7 @@ def calc_key(gu: float, ru: float, h: float, km: float, mode: int) -> tuple[floa
     return k1 - TIE_EPS * m, 0.0
 
 
-@njit(**_NO_NRT)
+@njit(cache=True, _nrt=False)  # type: ignore[call-overload]  # stub lacks _nrt
 def _update_vertex(g, rhs, hk1, hk2, hnode, pos, size, u, start, km, width, h_scale, mode):
     """The paper's UpdateVertex: (re)key an inconsistent cell, drop a consistent one."""
     gu = g[u]
@@ -224,7 +224,7 @@ def _best_successor(state, cost, has_cost, width, g, u, corner_cutting):
     return best, arg
 
 
-@njit(nogil=True, **_NO_NRT)
+@njit(cache=True, nogil=True, _nrt=False)  # type: ignore[call-overload]  # stub lacks _nrt
 def compute_shortest_path(
     state: np.ndarray,
     cost: np.ndarray,

@@ -233,8 +233,8 @@ def _load_inputs(
         from planning.demo import make_demo
 
         scene = make_demo()
-        maps = scene.maps()
-        return maps, scene.gt, {"demo": True, "scene": scene}, maps["input"], {}
+        demo_maps = scene.maps()
+        return demo_maps, scene.gt, {"demo": True, "scene": scene}, demo_maps["input"], {}
     if not args.gt:
         raise ValueError("--gt FILE is required (or --demo)")
     if not args.map:

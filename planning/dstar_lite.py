@@ -52,6 +52,14 @@ __all__ = ["DStarLite", "warmup"]
 KeyOrder = Literal["deep", "paper"]
 _KEY_ORDERS: dict[str, int] = {"deep": _dk.KEYS_DEEP, "paper": _dk.KEYS_PAPER}
 
+# The kernels' leading arguments: state, cost, has_cost, width, g, rhs, hk1, hk2, hnode, pos,
+# heap size.
+_SearchState = tuple[
+    np.ndarray, np.ndarray, bool, int,
+    np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+    int,
+]
+
 
 class DStarLite:
     """Incremental planner from a moving robot to a fixed ``goal`` on an obstacle belief.
@@ -337,7 +345,7 @@ class DStarLite:
 
     # -- internals ----------------------------------------------------------------------------
 
-    def _search_state(self) -> tuple:
+    def _search_state(self) -> _SearchState:
         """The leading arguments of the search kernels: graph, costs, g / rhs, heap and its size."""
         return (
             self._state,
@@ -357,8 +365,8 @@ class DStarLite:
         return (cell[0] + 1) * self._width + cell[1] + 1
 
     def _check_inside(self, cell: Sequence[int], name: str) -> Cell:
-        # astar's check (type, bounds; same messages) on a stand-in grid with no obstacles.
-        return _check_cell(cell, name, _NoObstacles(self._shape))
+        # astar's check (type, bounds; same messages) on an all-free grid (a zero-stride view).
+        return _check_cell(cell, name, np.broadcast_to(np.False_, self._shape))
 
     def _sync_km(self) -> None:
         """The paper's km += h(s_last, s_start); s_last = s_start, done before keys are made."""
@@ -407,16 +415,6 @@ class DStarLite:
         )
         self._size = int(self._size)
         return int(changed)
-
-
-class _NoObstacles:
-    """Looks like an all-free bool grid of ``shape`` to `planning.astar._check_cell`."""
-
-    def __init__(self, shape: tuple[int, int]) -> None:
-        self.shape = shape
-
-    def __getitem__(self, index: object) -> bool:
-        return False
 
 
 def warmup() -> None:

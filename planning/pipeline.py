@@ -31,7 +31,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -124,6 +124,8 @@ class BevInput:
 
 
 SensorInput = StereoInput | LidarInput | BevInput
+InputKind = Literal["stereo", "lidar", "bev"]
+_INPUT_KINDS: dict[type, InputKind] = {StereoInput: "stereo", LidarInput: "lidar", BevInput: "bev"}
 
 
 @dataclass(frozen=True)
@@ -197,7 +199,7 @@ class PlanOutcome:
     """
 
     grid: GridSpec
-    input_kind: str
+    input_kind: InputKind
     unknown: UnknownMode
     input_classes: np.ndarray
     input_mask: np.ndarray
@@ -224,7 +226,7 @@ class PlanOutcome:
     observed_share: float | None = None
 
     @property
-    def status(self) -> str:
+    def status(self) -> Literal["ok", "no_path"]:
         return "ok" if self.path is not None else "no_path"
 
 
@@ -280,6 +282,8 @@ def build_bev(
         if train is None:
             pixel = inp.pixel_train
             if pixel is None:
+                # A scan without labels comes with a left image (LidarInput's contract).
+                assert inp.left is not None, "LidarInput needs point_train, pixel_train or left"
                 pixel = _segment(models, inp.left, "left", timer)
                 segmented = True
             with timer("fusion"):
@@ -448,11 +452,13 @@ def plan(
     model_info: tuple[str, str] | None = None
     trust: TrustConfig | None = None
     if inpaint:
+        inpainter = models.inpainter
+        assert inpainter is not None  # ModelUnavailable above otherwise
         with timer("inpaint"):
-            result = models.inpainter(input_classes, input_mask)
+            result = inpainter(input_classes, input_mask)
         classes = np.asarray(result.classes, dtype=np.uint8)
         prob = np.asarray(result.obstacle_prob, dtype=np.float32)
-        model_info = (str(models.inpainter.name), str(models.inpainter.version))
+        model_info = (str(inpainter.name), str(inpainter.version))
         trust = query.trust
     else:
         classes = input_classes
@@ -486,7 +492,7 @@ def plan(
     calib = inp.calib if isinstance(inp, StereoInput | LidarInput) else None
     return PlanOutcome(
         grid=grid,
-        input_kind={StereoInput: "stereo", LidarInput: "lidar", BevInput: "bev"}[type(inp)],
+        input_kind=_INPUT_KINDS[type(inp)],
         unknown=query.unknown,
         input_classes=input_classes,
         input_mask=input_mask,

@@ -154,6 +154,6 @@ def warmup() -> None:
     theta_star(occ, (0, 0), (3, 3), corner_cutting=False)
     line_of_sight(occ, (0, 0), (3, 3))
     for cc in (True, False):
-        drive_cells(
-            occ, theta_star(occ, (0, 0), (3, 3), corner_cutting=cc).waypoints, corner_cutting=cc
-        )
+        waypoints = theta_star(occ, (0, 0), (3, 3), corner_cutting=cc).waypoints
+        assert waypoints is not None  # (3, 3) is reachable on this grid
+        drive_cells(occ, waypoints, corner_cutting=cc)

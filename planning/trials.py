@@ -147,7 +147,10 @@ def sample_trials(
     if mode is StartMode.FIXED:
         if not sigma > 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")
-        c = tuple(int(v) for v in (center if center is not None else sensor_cell(free.shape)))
+        cv = center if center is not None else sensor_cell(free.shape)
+        if len(cv) != 2:
+            raise ValueError(f"center must be a (row, col) pair, got {center!r}")
+        c: Cell = (int(cv[0]), int(cv[1]))
     draws = 0
 
     def draw_start() -> Cell:

@@ -255,6 +255,7 @@ def decode_input(
     calib, source = _calib_of(files, kind, notes)
     left = decode_image(files["left"].data, "left") if "left" in files else None
     if kind == "stereo":
+        assert left is not None  # input_kind: a stereo pair has both images
         right = decode_image(files["right"].data, "right")
         _check_same_size(left, right, "right", "left")
         pixel = None
@@ -312,12 +313,13 @@ def run_job(job: PlanJob, models: Models, grid: GridSpec) -> tuple[bytes, str, d
     if job.fmt is OutputFormat.PNG or "panel" in job.include:
         with timer("render"):
             panel = encode_png(render_panel(out))
-    headers = {"X-Plan-Status": out.status}
+    headers: dict[str, str] = {"X-Plan-Status": out.status}
     if out.length_m is not None:
         headers["X-Path-Length-M"] = f"{out.length_m:.3f}"
     if job.fmt is OutputFormat.PNG:
         timer.ms["total"] = (time.perf_counter() - t0) * 1e3
         headers["X-Timings-Ms"] = ",".join(f"{k}={v:.1f}" for k, v in timer.ms.items())
+        assert panel is not None  # rendered above for PNG
         return panel, "image/png", headers
     timer.ms["total"] = (time.perf_counter() - t0) * 1e3
     body = build_response(out, job.include, panel if "panel" in job.include else None)

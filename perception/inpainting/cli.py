@@ -369,6 +369,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     from perception.inpainting.checkpoint import load_export
     from perception.inpainting.data import find_pairs
     from perception.inpainting.infer import Inpainter, _file_version
+    from perception.inpainting.model import InpaintNet
 
     seqs = _sequences(args.sequences, "--sequences")
     evals = [_parse_eval(t) for t in args.eval]
@@ -384,6 +385,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     if side.is_file() and side.resolve() != out.resolve():
         raise ValueError(f"{side} exists and would override the new calibration; remove it")
     model_, config_, meta_ = load_export(args.weights)
+    assert isinstance(model_, InpaintNet)  # load_export builds an InpaintNet
     inp = Inpainter(model_, config_, meta_, version=_file_version(Path(args.weights)))
     if args.threads:
         import torch

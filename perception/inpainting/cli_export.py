@@ -65,7 +65,8 @@ def run_export(args: argparse.Namespace) -> int:
     rows, cols = args.map_shape
     # The working grid the Inpainter pads and pools a map of this size to.
     shape = (-(-rows // (k * m)) * m, -(-cols // (k * m)) * m)
-    net = inp.model.to(memory_format=torch.contiguous_format)
+    # torch's Module.to overloads omit the memory_format keyword its runtime accepts.
+    net = inp.model.to(memory_format=torch.contiguous_format)  # type: ignore[call-overload]
     data = export_onnx(net, shape, inp.meta, inp.version)
 
     runner = OnnxNetwork(None, threads=None)

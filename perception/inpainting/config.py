@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from perception.inpainting.resample import POOL_RULES
+from perception.inpainting.resample import POOL_RULES, PoolRule
 from perception.labels import NUM_TRAIN
 
 __all__ = ["InpaintConfig", "NUM_CLASSES", "IN_CHANNELS"]
@@ -47,7 +47,7 @@ class InpaintConfig:
     attn_fuse_k: int = 3
     attn_hole_threshold: float = 0.9
     attn_source_max_hole: float = 0.0
-    pool: str = "majority"  # map -> working grid class pooling: majority | obstacle (resample)
+    pool: PoolRule = "majority"  # map -> working grid class pooling: majority | obstacle (resample)
     prior: bool = False  # also read the nearest-observed prior channels (``prior``)
 
     def __post_init__(self) -> None:

@@ -256,7 +256,7 @@ class Inpainter:
             raise ValueError(f"pool factor must be >= 1, got {k}")
         h, w = classes.shape
         pc, pm = pad_to_multiple(classes, mask, k * self.config.multiple)
-        cc, cm = pool_map(pc, pm, k, class_rule=self.config.pool)  # type: ignore[arg-type]
+        cc, cm = pool_map(pc, pm, k, class_rule=self.config.pool)
         done_c, probs_c = self.predict_working(cc, cm)
         known = classes > 0
         hole = mask & ~known

@@ -97,7 +97,9 @@ def export_onnx(
         # The tracer warns about the shape checks it freezes: the graph is per shape by design.
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            head, (x,), buf, input_names=["x"], output_names=["probs"],
+            head, (x,),
+            buf,  # type: ignore[arg-type]  # stub says path; the exporter also takes a file-like
+            input_names=["x"], output_names=["probs"],
             opset_version=ONNX_OPSET, dynamo=False,
         )
     return _with_metadata(buf.getvalue(), {
@@ -185,7 +187,8 @@ class OnnxNetwork:
         """Open a session for working shape ``shape`` (h, w)."""
         src = model_bytes_or_path
         src = str(src) if isinstance(src, Path) else src
-        self.sessions[tuple(shape)] = self._ort.InferenceSession(
+        h, w = shape
+        self.sessions[(h, w)] = self._ort.InferenceSession(
             src, self._options(), providers=["CPUExecutionProvider"]
         )
 

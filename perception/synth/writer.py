@@ -101,7 +101,8 @@ FORMAT_VERSION = 1
 class WorldLike(Protocol):
     """What the writer needs from a world (``perception.synth.world.World`` has it)."""
 
-    mesh: MeshLike
+    @property
+    def mesh(self) -> MeshLike: ...
 
     def drive(
         self, n_frames: int, rng: np.random.Generator, speed_mps: float = ..., dt: float = ...
@@ -551,6 +552,6 @@ def config_with(cfg: SynthConfig, **changes: Any) -> SynthConfig:
             nested.setdefault(outer, {})[inner] = v
         else:
             flat[k] = v
-    for outer, inner in nested.items():
-        flat[outer] = dataclasses.replace(getattr(cfg, outer), **inner)
+    for outer, sub in nested.items():
+        flat[outer] = dataclasses.replace(getattr(cfg, outer), **sub)
     return dataclasses.replace(cfg, **flat)

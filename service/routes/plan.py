@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import time
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 from fastapi.responses import Response
@@ -58,7 +58,8 @@ _FILE_DOC = {
     "scan": "KITTI velodyne .bin: float32 x, y, z, remission per point (metres).",
     "bev": "A BEV colour PNG in the method's convention (grid size), to inpaint and plan.",
 }
-_ERRORS = {
+# FastAPI's ``responses`` type: status code -> OpenAPI response fields.
+_ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": ErrorResponse, "description": text}
     for code, text in {
         400: "The multipart body itself is malformed (cannot be parsed).",
@@ -134,8 +135,8 @@ async def read_uploads(
             raise ServiceError(413, name, f"{len(data)} bytes is over the {limit} byte limit")
         files[name] = Upload(name, data, up.content_type)
     kind = input_kind(set(files))
-    for up in files.values():
-        check_media(up, kind)
+    for upload in files.values():
+        check_media(upload, kind)
     return files
 
 
