@@ -4,28 +4,20 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from service.cli import CliError
+from perception.cli_util import CliError, at_least
 
 # perception.io.decode.LabelsFormat values, spelled out so that the parser does not import
 # the decoders (cv2, PIL); tests/service/test_client_cli.py checks they agree.
 LABELS_FORMATS: tuple[str, ...] = ("kitti_raw", "cityscapes_train", "kitti_rgb", "cityscapes_rgb")
 
-__all__ = ["register"]
+if TYPE_CHECKING:
+    from service.settings import ServiceSettings
 
-
-def _positive(kind: type, minimum: float):  # noqa: ANN202 - argparse type factory
-    def parse(text: str):  # noqa: ANN202
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {text}")
-        return value
-
-    return parse
+__all__ = ["register", "settings_from_args"]
 
 
 class _DeprecatedAlias(argparse.Action):
@@ -45,111 +37,139 @@ class _DeprecatedAlias(argparse.Action):
 def register(sub: argparse._SubParsersAction) -> None:
     serve = sub.add_parser(
         "serve",
-        help="run the HTTP service (POST /plan, /healthz, /readyz, /version, /docs)",
-        description="Start the FastAPI service under uvicorn. Models load once at start-up.",
+        help="run the HTTP service (POST /plan, /healthz, /readyz, /version, /metrics, /docs)",
+        description=(
+            "Start the FastAPI service under uvicorn. Models load once at start-up. Every "
+            "option can also be set by an environment variable, IMAGINE_ + the setting's name "
+            "in upper case (IMAGINE_WORKERS=4, IMAGINE_WEIGHTS=/models/inpaint.pt, "
+            "IMAGINE_MAX_UPLOAD_MB=50, IMAGINE_LOG_FORMAT=text; shown with each option): a flag "
+            "given here beats the variable, the variable beats the default."
+        ),
+        argument_default=argparse.SUPPRESS,  # only the flags given override the environment
     )
-    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    serve.add_argument("--port", type=_positive(int, 1), default=8000, help="TCP port (8000)")
+    serve.add_argument("--host", help="address to bind (default 127.0.0.1; IMAGINE_HOST)")
+    serve.add_argument(
+        "--port", type=at_least(int, 1), help="TCP port (default 8000; IMAGINE_PORT)"
+    )
     serve.add_argument(
         "--workers",
-        type=_positive(int, 1),
-        default=1,
-        help="plans computed at the same time, in a thread pool (default 1); scale out "
-        "with more replicas behind a load balancer",
+        type=at_least(int, 1),
+        help="plans computed at the same time, in a thread pool (default 1; IMAGINE_WORKERS); "
+        "scale out with more replicas behind a load balancer",
     )
     serve.add_argument(
         "--queue",
-        type=_positive(int, 0),
-        default=8,
+        type=at_least(int, 0),
         help="requests that may wait for a worker; beyond that the service answers 503 with "
-        "Retry-After (default 8)",
+        "Retry-After (default 8; IMAGINE_QUEUE)",
     )
     serve.add_argument(
         "--weights",
         type=Path,
-        default=None,
-        help="inpainting checkpoint (default inpaint.pt in $IMAGINE_WEIGHTS_DIR, else in "
-        "weights/; if that is absent the "
-        "service runs and refuses unknown=inpaint with 503)",
+        help="inpainting checkpoint, which must then load (IMAGINE_WEIGHTS; default inpaint.pt "
+        "in $IMAGINE_WEIGHTS_DIR, else in weights/; if that is absent the service runs and "
+        "refuses unknown=inpaint with 503)",
     )
     serve.add_argument(
         "--seg-weights",
         type=Path,
-        default=None,
         help="DeepLabv3+ checkpoint for images sent without labels; backbone, classes "
         "(20 SemanticKITTI or 19 Cityscapes) and input scale are read from the file "
-        "(default segmenter.pt in $IMAGINE_WEIGHTS_DIR, else in weights/, when present)",
+        "(IMAGINE_SEG_WEIGHTS; default segmenter.pt in $IMAGINE_WEIGHTS_DIR, else in "
+        "weights/, when present)",
     )
     serve.add_argument(
         "--no-segmenter",
         action="store_true",
-        help="load no segmentation model: images must come with per-pixel labels",
+        help="load no segmentation model: images must come with per-pixel labels "
+        "(IMAGINE_SEGMENTER=false)",
     )
-    serve.add_argument("--device", default="cpu", help="torch device: cpu or cuda (cpu)")
+    serve.add_argument("--device", help="torch device: cpu or cuda (default cpu; IMAGINE_DEVICE)")
+    serve.add_argument(
+        "--runtime",
+        choices=("torch", "onnx"),
+        help="inference runtime of the inpainting network: torch (default) or onnx (ONNX "
+        "Runtime, the onnx extra; the graph is exported from the weights at start-up) "
+        "(IMAGINE_RUNTIME)",
+    )
     serve.add_argument(
         "--stereo",
         choices=("sgbm", "psmnet"),
-        default="sgbm",
-        help="disparity backend: OpenCV SGBM, no weights (default), or PSMNet (--psmnet)",
+        help="disparity backend: OpenCV SGBM, no weights (default), or PSMNet (--psmnet) "
+        "(IMAGINE_STEREO)",
     )
     serve.add_argument(
         "--psmnet",
         type=Path,
-        default=None,
         help="PSMNet checkpoint for --stereo psmnet (the released format); if the file is "
-        "missing the service runs and answers stereo requests with 503 naming it",
+        "missing the service runs and answers stereo requests with 503 naming it "
+        "(IMAGINE_PSMNET)",
     )
     serve.add_argument(
         "--geometry",
         choices=("auto", "on", "off"),
-        default="auto",
         help="ground-model obstacles overruling labels: auto = for segmenter labels (default), "
-        "on, off",
+        "on, off (IMAGINE_GEOMETRY)",
     )
     serve.add_argument(
         "--psmnet-align-corners",
         choices=("true", "false"),
-        default="true",
-        help="true for the 2018 PSMNet releases (default), false for torch >= 1.x trainings",
+        help="true for the 2018 PSMNet releases (default), false for torch >= 1.x trainings "
+        "(IMAGINE_PSMNET_ALIGN_CORNERS)",
     )
     serve.add_argument(
         "--torch-threads",
-        type=_positive(int, 0),
-        default=1,
+        type=at_least(int, 0),
         help="torch intra-op threads (default 1: scale with --workers and replicas; 2 threads "
-        "on 2 busy cores made inpainting ~8x slower); 0 = torch's default",
+        "on 2 busy cores made inpainting ~8x slower); 0 = torch's default "
+        "(IMAGINE_TORCH_THREADS)",
     )
     serve.add_argument(
         "--max-upload-mb",
-        type=_positive(float, 0.001),
-        default=20.0,
-        help="size limit per uploaded file in MB; larger files get 413 (20)",
+        type=at_least(float, 0.001),
+        help="size limit per uploaded file in MB; larger files get 413 (default 20; "
+        "IMAGINE_MAX_UPLOAD_MB)",
     )
     serve.add_argument(
         "--request-timeout",
-        type=_positive(float, 0.001),
-        default=10.0,
+        type=at_least(float, 0.001),
         help="seconds a POST /plan may take once its upload is received, queue included; then "
-        "504 and the worker abandons the job at its next stage (10)",
+        "504 and the worker abandons the job at its next stage (default 10; "
+        "IMAGINE_REQUEST_TIMEOUT_S)",
     )
     serve.add_argument(
         "--max-stereo-mpx",
-        type=_positive(float, 0.001),
-        default=4.0,
-        help="largest stereo / segmentation image in megapixels, larger is 422 (4)",
+        type=at_least(float, 0.001),
+        help="largest stereo / segmentation image in megapixels, larger is 422 (default 4; "
+        "IMAGINE_MAX_STEREO_MPX)",
     )
     serve.add_argument(
         "--max-parsing",
-        type=_positive(int, 1),
-        default=None,
+        type=at_least(int, 1),
         help="POST /plan requests accepted at once, uploads included (default workers + queue "
-        "+ 2); more get 503 before their body is read",
+        "+ 2; IMAGINE_MAX_PARSING); more get 503 before their body is read",
     )
     serve.add_argument(
         "--log-level",
         choices=("critical", "error", "warning", "info", "debug"),
-        default="info",
-        help="uvicorn log level (info)",
+        help="log level of the service and uvicorn (default info; IMAGINE_LOG_LEVEL)",
+    )
+    serve.add_argument(
+        "--log-format",
+        choices=("json", "text"),
+        help="json: every log line one JSON object, one access line per request with its "
+        "request id, status, input kind, duration and stage timings (default); text: "
+        "uvicorn-style lines (IMAGINE_LOG_FORMAT)",
+    )
+    serve.add_argument(
+        "--no-access-log",
+        action="store_true",
+        help="write no access line per request (IMAGINE_ACCESS_LOG=false)",
+    )
+    serve.add_argument(
+        "--no-metrics",
+        action="store_true",
+        help="record no Prometheus metrics; /metrics answers 404 (IMAGINE_METRICS=false)",
     )
     serve.set_defaults(func=run_serve)
 
@@ -175,7 +195,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help=argparse.SUPPRESS)  # fmt: skip
     client.add_argument("--out", type=Path, required=True, help="output folder")
     client.add_argument(
-        "--concurrency", type=_positive(int, 1), default=4, help="requests in flight (4)"
+        "--concurrency", type=at_least(int, 1), default=4, help="requests in flight (4)"
     )
     client.add_argument(
         "--input",
@@ -199,53 +219,104 @@ def register(sub: argparse._SubParsersAction) -> None:
         "SemanticKITTI ids (kitti_raw, default), Cityscapes train ids, or either palette",
     )  # fmt: skip
     client.add_argument(
-        "--retries", type=_positive(int, 0), default=6,
+        "--retries", type=at_least(int, 0), default=6,
         help="retries on 503 / connection errors (default 6)",
     )  # fmt: skip
     client.add_argument(
-        "--timeout", type=_positive(float, 0.1), default=120.0, help="seconds per request (120)"
+        "--timeout", type=at_least(float, 0.1), default=120.0, help="seconds per request (120)"
     )
     client.set_defaults(func=run_client_cmd)
 
 
-def run_serve(args: argparse.Namespace) -> int:
-    import logging
+# `imagine serve` flag (argparse dest) -> (ServiceSettings field, value from the flag's value).
+_SERVE_FLAGS: dict[str, tuple[str, Callable[[Any], Any]]] = {
+    "host": ("host", str),
+    "port": ("port", int),
+    "workers": ("workers", int),
+    "queue": ("queue", int),
+    "weights": ("weights", Path),
+    "seg_weights": ("seg_weights", Path),
+    "no_segmenter": ("segmenter", lambda given: not given),
+    "device": ("device", str),
+    "runtime": ("runtime", str),
+    "stereo": ("stereo", str),
+    "psmnet": ("psmnet", Path),
+    "geometry": ("geometry", str),
+    "psmnet_align_corners": ("psmnet_align_corners", lambda text: text == "true"),
+    "torch_threads": ("torch_threads", int),  # 0: torch's default (the settings map it)
+    "max_upload_mb": ("max_upload_mb", float),
+    "request_timeout": ("request_timeout_s", float),
+    "max_stereo_mpx": ("max_stereo_mpx", float),
+    "max_parsing": ("max_parsing", int),
+    "log_level": ("log_level", str),
+    "log_format": ("log_format", str),
+    "no_access_log": ("access_log", lambda given: not given),
+    "no_metrics": ("metrics", lambda given: not given),
+}
 
+
+def _source(field: str, flags: dict[str, Any]) -> str:
+    """How the user set ``field``: its flag if given, else its environment variable."""
+    for dest, (name, _) in _SERVE_FLAGS.items():
+        if name == field and field in flags:
+            return "--" + dest.replace("_", "-")
+    from service.settings import ENV_PREFIX
+
+    return ENV_PREFIX + field.upper()
+
+
+def settings_from_args(args: argparse.Namespace) -> ServiceSettings:
+    """The service's settings: the flags given on the command line, over the ``IMAGINE_*``
+    environment, over the defaults. Naming a checkpoint (``--weights`` or ``IMAGINE_WEIGHTS``)
+    makes it required: it must load, or the service does not start."""
+    from pydantic import ValidationError
+
+    from service.settings import ServiceSettings
+
+    given = vars(args)
+    flags = {name: convert(given[dest]) for dest, (name, convert) in _SERVE_FLAGS.items()
+             if dest in given}  # fmt: skip
+    try:
+        settings = ServiceSettings(**flags)
+        if settings.weights is not None and not settings.require_weights:
+            settings = ServiceSettings(**flags, require_weights=True)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = str(err["loc"][0]) if err.get("loc") else "settings"
+        raise CliError(f"{_source(field, flags)}: {err['msg']}") from None
+    if not settings.segmenter and settings.seg_weights is not None:
+        raise CliError(
+            f"{_source('seg_weights', flags)} and {_source('segmenter', flags)} (--no-segmenter) "
+            "contradict each other: give one"
+        )
+    if settings.psmnet is not None and settings.stereo != "psmnet":
+        raise CliError(f"{_source('psmnet', flags)} is only used with --stereo psmnet")
+    for field in ("weights", "seg_weights"):
+        path = getattr(settings, field)
+        if path is not None and not path.is_file():
+            raise CliError(f"{_source(field, flags)} {path}: no such file")
+    return settings
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """``imagine serve``: settings from flags and environment, logging, then uvicorn."""
     import uvicorn
 
     from service.app import create_app
-    from service.settings import ServiceSettings
+    from service.observability import configure_logging
 
-    if args.no_segmenter and args.seg_weights is not None:
-        raise CliError("--seg-weights and --no-segmenter contradict each other: give one")
-    if args.psmnet is not None and args.stereo != "psmnet":
-        raise CliError("--psmnet is only used with --stereo psmnet")
-    for flag, path in (("--weights", args.weights), ("--seg-weights", args.seg_weights)):
-        if path is not None and not path.is_file():
-            raise CliError(f"{flag} {path}: no such file")
-    settings = ServiceSettings(
-        weights=args.weights,
-        require_weights=args.weights is not None,
-        seg_weights=args.seg_weights,
-        segmenter=not args.no_segmenter,
-        device=args.device,
-        workers=args.workers,
-        queue=args.queue,
-        max_upload_mb=args.max_upload_mb,
-        torch_threads=args.torch_threads or None,
-        request_timeout_s=args.request_timeout,
-        max_stereo_mpx=args.max_stereo_mpx,
-        max_parsing=args.max_parsing,
-        stereo=args.stereo,
-        psmnet=args.psmnet,
-        psmnet_align_corners=args.psmnet_align_corners == "true",
-        geometry=args.geometry,
+    settings = settings_from_args(args)
+    # Every record (the service's, uvicorn's, one access line per request) through one handler
+    # in the chosen format; uvicorn's own access log would repeat the access lines.
+    configure_logging(settings.log_format, settings.log_level)
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        log_config=None,
+        access_log=False,
     )
-    # The service's own messages (model loading) in uvicorn's style, at uvicorn's level.
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(levelname)s:     %(name)s: %(message)s"
-    )
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
     return 0
 
 

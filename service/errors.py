@@ -1,7 +1,9 @@
 """One JSON error shape for every 4xx/5xx the service sends, and the handlers that make it.
 
-Body: ``{"error": {"status": 422, "field": "scan", "reason": "..."}}``. ``field`` names the
-form field (or query/path parameter) at fault, or is null when no single field is.
+Body: ``{"error": {"status": 422, "field": "scan", "reason": "...", "request_id": "..."}}``.
+``field`` names the form field (or query/path parameter) at fault, or is null when no single
+field is; ``request_id`` is the request's id (``service.observability``, also in the
+``X-Request-ID`` response header), null only outside the app's middleware.
 FastAPI's own validation errors and Starlette's HTTP errors (404, 405) are rewritten to it.
 
 The library's domain errors (``perception.errors``) map to statuses here and only here:
@@ -20,6 +22,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from perception.errors import DeadlineExceeded, InputError, ModelUnavailable, UnsupportedInput
+from service.observability import REQUEST_ID_HEADER, request_id_of
 
 __all__ = ["ServiceError", "error_response", "install_error_handlers"]
 
@@ -44,9 +47,17 @@ class ServiceError(Exception):
 
 
 def error_response(
-    status: int, field: str | None, reason: str, headers: dict[str, str] | None = None
+    status: int,
+    field: str | None,
+    reason: str,
+    headers: dict[str, str] | None = None,
+    request_id: str | None = None,
 ) -> JSONResponse:
-    body = {"error": {"status": status, "field": field, "reason": reason}}
+    """The error body (``ErrorResponse``) as a response; with a ``request_id``, also in the
+    ``X-Request-ID`` header (so a 500 sent outside the middleware carries it too)."""
+    body = {"error": {"status": status, "field": field, "reason": reason, "request_id": request_id}}
+    if request_id is not None:
+        headers = {**(headers or {}), REQUEST_ID_HEADER: request_id}
     return JSONResponse(body, status_code=status, headers=headers)
 
 
@@ -56,52 +67,60 @@ def _field_of(loc: tuple | list) -> str | None:
     return ".".join(parts) or None
 
 
+def _rid(request: Request) -> str | None:
+    return request_id_of(request.scope)
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Route every exception the app can raise to the one JSON error shape."""
 
     @app.exception_handler(ServiceError)
-    async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
-        return error_response(exc.status, exc.field, exc.reason, exc.headers)
+    async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        return error_response(exc.status, exc.field, exc.reason, exc.headers, _rid(request))
 
     @app.exception_handler(InputError)
-    async def _input_error(_: Request, exc: InputError) -> JSONResponse:
+    async def _input_error(request: Request, exc: InputError) -> JSONResponse:
         status = 415 if isinstance(exc, UnsupportedInput) else 422
-        return error_response(status, exc.field, exc.reason)
+        return error_response(status, exc.field, exc.reason, request_id=_rid(request))
 
     @app.exception_handler(ModelUnavailable)
-    async def _model_unavailable(_: Request, exc: ModelUnavailable) -> JSONResponse:
-        return error_response(503, exc.field, exc.reason)
+    async def _model_unavailable(request: Request, exc: ModelUnavailable) -> JSONResponse:
+        return error_response(503, exc.field, exc.reason, request_id=_rid(request))
 
     @app.exception_handler(DeadlineExceeded)
-    async def _deadline(_: Request, exc: DeadlineExceeded) -> JSONResponse:
-        return error_response(504, None, str(exc))
+    async def _deadline(request: Request, exc: DeadlineExceeded) -> JSONResponse:
+        return error_response(504, None, str(exc), request_id=_rid(request))
 
     @app.exception_handler(ValueError)
-    async def _value_error(_: Request, exc: ValueError) -> JSONResponse:
+    async def _value_error(request: Request, exc: ValueError) -> JSONResponse:
         # Not an InputError, yet raised by a library stage on the request's input: a 422 for
         # the client, and a traceback in the log so the stage learns to say which input.
         log.warning("a ValueError that is not an InputError reached the service", exc_info=exc)
-        return error_response(422, None, f"invalid input: {exc}")
+        return error_response(422, None, f"invalid input: {exc}", request_id=_rid(request))
 
     @app.exception_handler(RequestValidationError)
-    async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = exc.errors()
         if not errors:
-            return error_response(422, None, "invalid request")
+            return error_response(422, None, "invalid request", request_id=_rid(request))
         first = errors[0]
         field = _field_of(first.get("loc", ()))
         msg = str(first.get("msg", "invalid value"))
         if first.get("type") == "missing":
             msg = "required field is missing"
         more = f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else ""
-        return error_response(422, field, msg + more)
+        return error_response(422, field, msg + more, request_id=_rid(request))
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return error_response(exc.status_code, None, str(exc.detail), dict(exc.headers or {}))
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return error_response(
+            exc.status_code, None, str(exc.detail), dict(exc.headers or {}), _rid(request)
+        )
 
     @app.exception_handler(Exception)
-    async def _unexpected(_: Request, exc: Exception) -> JSONResponse:
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         # A bug, not bad input: log the traceback, answer in the same shape without details.
         log.exception("unhandled error while serving a request")
-        return error_response(500, None, f"internal error ({type(exc).__name__})")
+        return error_response(
+            500, None, f"internal error ({type(exc).__name__})", request_id=_rid(request)
+        )

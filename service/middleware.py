@@ -1,11 +1,15 @@
 """ASGI middleware that guards the service before a request body is parsed: the request size
-limit (413) and the limit on plan requests in flight (503 with Retry-After)."""
+limit (413) and the limit on plan requests in flight (503 with Retry-After). Their error bodies
+carry the request id ``service.observability.RequestObserver`` (the outermost middleware) gave
+the request."""
 
 from __future__ import annotations
 
+from prometheus_client import Gauge
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import error_response
+from service.observability import request_id_of
 from service.settings import MB
 
 __all__ = ["UploadLimit", "InflightLimit"]
@@ -31,7 +35,9 @@ class UploadLimit:
                 except ValueError:
                     too_big = False
                 if too_big:
-                    await error_response(413, None, reason)(scope, receive, send)
+                    await error_response(413, None, reason, request_id=request_id_of(scope))(
+                        scope, receive, send
+                    )
                     return
         seen = 0
         started = refused = False
@@ -48,7 +54,8 @@ class UploadLimit:
                     # and whatever it still tries to send is dropped below.
                     refused = True
                     if not started:
-                        await error_response(413, None, reason)(scope, receive, send)
+                        refusal = error_response(413, None, reason, request_id=request_id_of(scope))
+                        await refusal(scope, receive, send)
                     return {"type": "http.disconnect"}
             return message
 
@@ -66,13 +73,21 @@ class InflightLimit:
     """ASGI middleware: at most ``limit`` POST /plan requests are accepted at once, counted
     from before their body is read until their response is sent; one more is a 503 with
     Retry-After before any byte of its body is parsed, so uploads spooled to temporary files
-    stay under ``limit`` x the request size limit."""
+    stay under ``limit`` x the request size limit. ``gauge`` (optional) follows ``active``."""
 
-    def __init__(self, app: ASGIApp, limit: int, retry_after_s: int) -> None:
+    def __init__(
+        self, app: ASGIApp, limit: int, retry_after_s: int, gauge: Gauge | None = None
+    ) -> None:
         self.app = app
         self.limit = limit
         self.retry_after_s = retry_after_s
+        self.gauge = gauge
         self.active = 0
+
+    def _set_active(self, value: int) -> None:
+        self.active = value
+        if self.gauge is not None:
+            self.gauge.set(value)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope.get("path") != "/plan" or scope.get(
@@ -83,11 +98,12 @@ class InflightLimit:
         if self.active >= self.limit:
             reason = f"busy: {self.active} plan requests are being received or run"
             await error_response(
-                503, None, reason, {"Retry-After": str(self.retry_after_s)}
-            )(scope, receive, send)
+                503, None, reason, {"Retry-After": str(self.retry_after_s)},
+                request_id=request_id_of(scope),
+            )(scope, receive, send)  # fmt: skip
             return
-        self.active += 1  # one event loop: no lock needed
+        self._set_active(self.active + 1)  # one event loop: no lock needed
         try:
             await self.app(scope, receive, send)
         finally:
-            self.active -= 1
+            self._set_active(self.active - 1)

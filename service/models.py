@@ -38,10 +38,14 @@ def load_inpainter(settings: ServiceSettings) -> tuple[object | None, str | None
         if settings.weights is not None or settings.require_weights:
             raise RuntimeError(f"the inpainting package cannot be imported: {exc}") from exc
         return None, f"inpainting package unavailable: {exc}"
+    threads = settings.torch_threads if settings.runtime == "onnx" else None
     if settings.weights is not None:
-        return Inpainter.load(settings.weights, settings.device), None
+        inp = Inpainter.load(
+            settings.weights, settings.device, threads=threads, runtime=settings.runtime
+        )
+        return inp, None
     try:
-        return Inpainter.default(settings.device), None
+        return Inpainter.default(settings.device, threads=threads, runtime=settings.runtime), None
     except FileNotFoundError as exc:
         if settings.require_weights:
             raise

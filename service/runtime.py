@@ -1,7 +1,8 @@
-"""Process state shared by the routes: the loaded models, the worker pool, readiness.
+"""Process state shared by the routes: the loaded models, the worker pool, readiness, metrics.
 
 One ``Runtime`` per app (``app.state.runtime``); routes get it through the ``get_runtime``
-dependency, so tests can hand a route a runtime of their own.
+dependency, so tests can hand a route a runtime of their own. ``metrics`` is the app's own
+``service.observability.ServiceMetrics`` (set by ``create_app``; None when disabled).
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 from importlib import metadata
+from typing import TYPE_CHECKING
 
 from fastapi import Request
 
@@ -19,12 +21,16 @@ from service.schemas import ModelStatus
 from service.settings import ServiceSettings
 from service.worker import PlanPool
 
+if TYPE_CHECKING:
+    from service.observability import ServiceMetrics
+
 __all__ = ["Runtime", "get_runtime", "package_version"]
 
 log = logging.getLogger("service")
 
 
 def package_version() -> str:
+    """The installed package's version (``0+unknown`` when it is not installed)."""
     try:
         return metadata.version("planning-by-imagining")
     except metadata.PackageNotFoundError:
@@ -41,6 +47,7 @@ class Runtime:
         self.failure: str | None = None
         self.ready = threading.Event()
         self.pool = PlanPool(settings.workers, settings.queue)
+        self.metrics: ServiceMetrics | None = None
 
     def load(self) -> None:
         """Load and warm the models (runs in a thread; never raises)."""
@@ -60,6 +67,7 @@ class Runtime:
             log.error("model loading failed: %s", self.failure)
 
     def model_status(self) -> dict[str, ModelStatus]:
+        """Each model's state (empty until loading finished): loaded, name, version, error."""
         m = self.models
         if m is None:
             return {}

@@ -235,10 +235,17 @@ class ErrorDetail(BaseModel):
     status: int
     field: str | None = Field(description="Form field or parameter at fault; null if none.")
     reason: str
+    request_id: str | None = Field(
+        default=None,
+        description=(
+            "The request's id, as in the X-Request-ID response header (the client's own "
+            "X-Request-ID when it sent a sane one: 1 to 128 visible ASCII characters)."
+        ),
+    )
 
 
 class ErrorResponse(BaseModel):
-    """Every 4xx/5xx body: ``{"error": {"status", "field", "reason"}}``."""
+    """Every 4xx/5xx body: ``{"error": {"status", "field", "reason", "request_id"}}``."""
 
     error: ErrorDetail
 
@@ -332,7 +339,9 @@ def build_response(
         imagined_cells=int(imagined.sum()),
         path_imagined_obstacle_cells=on_path,
     )
-    planner_unknown = "occupied" if out.unknown.value == "occupied" else "free"
+    planner_unknown: Literal["free", "occupied"] = (
+        "occupied" if out.unknown.value == "occupied" else "free"
+    )
     path = None
     if out.path is not None:
         rows = np.array([c[0] for c in out.path])
@@ -349,7 +358,9 @@ def build_response(
         input=out.input_kind,
         unknown=out.unknown.value,
         planner_unknown=planner_unknown,
-        grid=GridInfo(**g.to_dict()),
+        grid=GridInfo(
+            x_min=g.x_min, x_max=g.x_max, y_min=g.y_min, y_max=g.y_max, resolution=g.resolution
+        ),
         occupancy=OccupancyGrid(
             info=MapMetaData(
                 resolution=g.resolution,

@@ -1,21 +1,38 @@
-"""Configuration of the HTTP service (one frozen pydantic model, filled by ``imagine serve``)."""
+"""Configuration of the HTTP service: one frozen pydantic-settings model.
+
+Every field can be set three ways, the first that applies winning: an explicit keyword (what
+``imagine serve`` passes for the flags the user gave), an environment variable ``IMAGINE_`` +
+the field name in upper case (``IMAGINE_WORKERS=4``, ``IMAGINE_WEIGHTS=/models/inpaint.pt``,
+``IMAGINE_MAX_UPLOAD_MB=50``, ``IMAGINE_LOG_FORMAT=text``; booleans as ``true``/``false``,
+an empty variable counts as unset), then the default below.
+
+``IMAGINE_WEIGHTS`` (the ``weights`` field: one inpainting checkpoint file) is not
+``IMAGINE_WEIGHTS_DIR`` (``perception.weights_dir``: the folder the *default* checkpoints
+``inpaint.pt`` / ``segmenter.pt`` are read from). No field is named ``weights_dir``, so the two
+never clash: the folder applies wherever ``weights`` / ``seg_weights`` are left unset.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["ServiceSettings", "MB"]
+__all__ = ["ServiceSettings", "MB", "ENV_PREFIX"]
 
 MB = 1024 * 1024
+ENV_PREFIX = "IMAGINE_"
 
 
-class ServiceSettings(BaseModel):
-    """What the app needs to start: model weights, device, pool sizes and upload limits."""
+class ServiceSettings(BaseSettings):
+    """What the app needs to start: model weights, device, pool sizes, upload limits, and how
+    ``imagine serve`` binds and logs. Read from ``IMAGINE_*`` environment variables too."""
 
-    model_config = ConfigDict(frozen=True)
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX, frozen=True, env_ignore_empty=True, extra="forbid"
+    )
 
     weights: Path | None = Field(
         default=None,
@@ -44,6 +61,13 @@ class ServiceSettings(BaseModel):
         description="Load a segmentation model at all (False: images need client labels).",
     )
     device: str = Field(default="cpu", description="torch device for the models.")
+    runtime: Literal["torch", "onnx"] = Field(
+        default="torch",
+        description=(
+            "Inference runtime of the inpainting network: torch (eager) or onnx (ONNX Runtime, "
+            "CPU; needs the onnx extra; exported from the weights when the models load)."
+        ),
+    )
     stereo: Literal["sgbm", "psmnet"] = Field(
         default="sgbm",
         description="Disparity backend: OpenCV SGBM (no weights) or PSMNet (needs --psmnet).",
@@ -118,6 +142,34 @@ class ServiceSettings(BaseModel):
             "upload bytes to this times the request size limit."
         ),
     )
+
+    host: str = Field(
+        default="127.0.0.1", description="Address imagine serve binds (0.0.0.0 in a container)."
+    )
+    port: int = Field(default=8000, ge=1, le=65535, description="TCP port imagine serve binds.")
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = Field(
+        default="info", description="Log level of the service and uvicorn."
+    )
+    log_format: Literal["json", "text"] = Field(
+        default="json",
+        description=(
+            "json: every log line one JSON object (the access lines with their fields at the "
+            "top level); text: uvicorn-style lines."
+        ),
+    )
+    access_log: bool = Field(
+        default=True,
+        description="One line per request on the 'service.access' logger (level info).",
+    )
+    metrics: bool = Field(
+        default=True, description="Record Prometheus metrics and serve them at /metrics."
+    )
+
+    @field_validator("torch_threads", mode="before")
+    @classmethod
+    def _zero_threads_is_default(cls, value: object) -> object:
+        # imagine serve --torch-threads 0 (and IMAGINE_TORCH_THREADS=0): torch's own default.
+        return None if value in (0, "0") else value
 
     @property
     def max_upload_bytes(self) -> int:

@@ -1,4 +1,5 @@
-"""``/healthz``, ``/readyz`` and ``/version``: what an orchestrator and an operator ask."""
+"""``/healthz``, ``/readyz``, ``/version`` and ``/metrics``: what an orchestrator, an operator and
+Prometheus ask. The metric names are listed in ``service.observability``."""
 
 from __future__ import annotations
 
@@ -7,10 +8,12 @@ from importlib import metadata
 from typing import Annotated
 
 from fastapi import APIRouter, Depends
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST
 
+from service.errors import ServiceError
 from service.runtime import Runtime, get_runtime, package_version
-from service.schemas import HealthResponse, ReadyResponse, VersionResponse
+from service.schemas import ErrorResponse, HealthResponse, ReadyResponse, VersionResponse
 
 __all__ = ["router", "API_VERSION"]
 
@@ -36,8 +39,10 @@ async def readyz(runtime: RuntimeDep) -> JSONResponse:
     if runtime.ready.is_set():
         body = ReadyResponse(status="ready", models=runtime.model_status())
         return JSONResponse(body.model_dump(), status_code=200)
-    status = "failed" if runtime.failure else "loading"
-    body = ReadyResponse(status=status, reason=runtime.failure or "models are loading")
+    body = ReadyResponse(
+        status="failed" if runtime.failure else "loading",
+        reason=runtime.failure or "models are loading",
+    )
     return JSONResponse(body.model_dump(), status_code=503)
 
 
@@ -56,3 +61,22 @@ async def version(runtime: RuntimeDep) -> VersionResponse:
         torch=torch_version,
         models=runtime.model_status(),
     )
+
+
+@router.get(
+    "/metrics",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"text/plain": {"schema": {"type": "string"}}},
+            "description": "Prometheus text exposition format (metric names: README, Operate).",
+        },
+        404: {"model": ErrorResponse, "description": "Metrics are off (IMAGINE_METRICS=false)."},
+    },
+)
+async def metrics(runtime: RuntimeDep) -> Response:
+    """Request counts and latencies by input kind and status, stage timings, queue depth,
+    requests in flight and model versions, in the Prometheus text format."""
+    if runtime.metrics is None:
+        raise ServiceError(404, None, "metrics are off (--no-metrics, IMAGINE_METRICS=false)")
+    return Response(runtime.metrics.exposition(), media_type=CONTENT_TYPE_LATEST)

@@ -59,3 +59,30 @@ def test_warm_up_runs_inpainter_and_segmenter_once() -> None:
     models_module.warm_up(models, grid)
     assert calls == [("inpaint", (32, 32), 512), ("segment", (96, 320, 3), np.dtype(np.uint8))]
     models_module.warm_up(Models(), grid)  # nothing loaded: A* only, no error
+
+
+def test_runtime_setting_picks_the_inpainting_runtime(tiny_weights, monkeypatch) -> None:
+    pytest.importorskip("onnxruntime", reason="the onnx extra is not installed")
+    from service.models import load_inpainter, warm_up
+
+    monkeypatch.setenv("IMAGINE_RUNTIME", "onnx")
+    settings = ServiceSettings(weights=tiny_weights, warmup=False)
+    assert settings.runtime == "onnx"
+    inp, err = load_inpainter(settings)
+    assert err is None and inp.runtime == "onnx"
+    torch_inp, _ = load_inpainter(settings.model_copy(update={"runtime": "torch"}))
+    from perception.grid import DEFAULT_GRID
+    from planning.pipeline import Models
+
+    # Warm-up exports the graph for the service grid's working shape, so no request pays it.
+    warm_up(Models(inpainter=inp, inpainter_error=None), DEFAULT_GRID)
+    assert set(inp.network.sessions) == {(128, 128)}
+    classes = np.zeros(DEFAULT_GRID.shape, np.uint8)
+    classes[100:140, :] = 9
+    mask = np.ones(DEFAULT_GRID.shape, bool)
+    a, b = inp(classes, mask), torch_inp(classes, mask)
+    assert np.array_equal(a.classes, b.classes)
+    np.testing.assert_allclose(a.obstacle_prob, b.obstacle_prob, atol=1e-5)
+    monkeypatch.setenv("IMAGINE_RUNTIME", "tensorrt")
+    with pytest.raises(ValueError, match="runtime"):
+        ServiceSettings()
