@@ -2,7 +2,13 @@
 
 Prints a Markdown table (median and min wall time per query, path cost, node expansions).
 Maps: (a) 175 x 145 street-like maps (the method's planning size), start and goal far apart;
-(b) 1024 x 1024 and (c) 2048 x 2048 uniform random grids with 25 % obstacles, corner to corner.
+(b) 1024 x 1024 and (c) 2048 x 2048 uniform random grids with 25 % obstacles, corner to corner;
+(d) weighted 1024 x 1024 grids: float cell costs of the trust-aware planner's log-odds model,
+1 + 2 * -log(1 - p) with p a smooth random "imagined obstacle" probability field (0..0.95),
+with 25 % and with 2 % lethal cells. Weighted rows check our cost against scikit-image's
+MCP_Geometric (a Dijkstra with the same move cost, length x mean of the two cells' costs);
+pyastar2d's weighted mode prices a move by the destination cell's weight with diagonals as 1,
+a different cost model, so its row is a timing on the same cost grid only.
 Numba compile time is excluded (the kernels are warmed up first); the time of the first call in
 a fresh process is measured separately, with numba's on-disk cache and without it.
 
@@ -39,6 +45,7 @@ class Case:
     occ: np.ndarray
     start: Cell
     goal: Cell
+    cost: np.ndarray | None = None  # float cell costs >= 1 (weighted cases)
 
 
 @dataclass
@@ -108,31 +115,45 @@ def random_case(n: int, rng: np.random.Generator) -> Case:
     return Case(f"random {n}x{n}, 25 %", occ, (0, 0), (n - 1, n - 1))
 
 
+def weighted_case(n: int, obstacles: float, rng: np.random.Generator) -> Case:
+    """An n x n grid of imagined-obstacle costs (log-odds model, lambda 2) with a share of
+    lethal cells, corner to corner."""
+    field = ndimage.gaussian_filter(rng.random((n, n)), sigma=6.0)
+    field = (field - field.min()) / (field.max() - field.min())
+    p = np.clip(field * 1.6 - 0.5, 0.0, 0.95)  # about half the cells imagined free (p = 0)
+    cost = 1.0 + 2.0 * -np.log1p(-p)
+    occ = rng.random((n, n)) < obstacles
+    occ[:3, :3] = occ[-3:, -3:] = False
+    return Case(f"weighted {n}x{n}, {obstacles:.0%} lethal", occ, (0, 0), (n - 1, n - 1), cost)
+
+
 def methods(case: Case) -> dict[str, Callable[[], tuple[float, int | None, str]]]:
     import pyastar2d
     from skimage.graph import MCP_Geometric
 
     occ, s, t = case.occ, case.start, case.goal
-    weights = np.where(occ, np.inf, 1.0).astype(np.float32)
-    mcp_costs = np.where(occ, np.inf, 1.0)
+    base = np.ones(occ.shape) if case.cost is None else case.cost
+    weights = np.where(occ, np.inf, base).astype(np.float32)
+    mcp_costs = np.where(occ, np.inf, base)
 
     def ours(h: str) -> Callable[[], tuple[float, int | None, str]]:
         def run() -> tuple[float, int | None, str]:
-            res = astar_search(occ, s, t, heuristic=h)
+            res = astar_search(occ, s, t, heuristic=h, cell_cost=case.cost)
             return res.cost, res.expansions, ""
 
         return run
 
     def pya() -> tuple[float, int | None, str]:
         p = pyastar2d.astar_path(weights, s, t, allow_diagonal=True)
-        cost = path_cost([tuple(x) for x in p.tolist()])
-        return cost, None, "diagonal priced 1: time only (cost is its path under our metric)"
+        cost = path_cost([tuple(x) for x in p.tolist()], cell_cost=case.cost)
+        note = "its own cost model: time only (cost: its path priced by ours)"
+        return cost, None, note
 
     def mcp() -> tuple[float, int | None, str]:
         m = MCP_Geometric(mcp_costs, fully_connected=True)
         cum, _ = m.find_costs([s], [t])
         m.traceback(t)
-        return float(cum[t]), None, "Dijkstra, same costs"
+        return float(cum[t]), None, "Dijkstra, same costs (checks ours)"
 
     return {
         "ours, octile": ours("octile"),
@@ -214,6 +235,8 @@ def main() -> int:
         ),
         ("random 1024x1024, 25 %", [random_case(1024, rng)], args.runs_large),
         ("random 2048x2048, 25 %", [random_case(2048, rng)], args.runs_large),
+        ("weighted 1024x1024, 25 % lethal", [weighted_case(1024, 0.25, rng)], args.runs_large),
+        ("weighted 1024x1024, 2 % lethal", [weighted_case(1024, 0.02, rng)], args.runs_large),
     ]
     print("| map | method | median ms | min ms | x pyastar2d | path cost | expansions | note |")
     print("|---|---|---:|---:|---:|---:|---:|---|")

@@ -24,6 +24,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "planning.cli",  # eval-planning
     "perception.cli",  # dataset
     "service.cli_commands",  # serve, client
+    "service.ros.cli",  # ros, bag
     "perception.synth.cli",  # synth
     "perception.inpainting.cli",  # train, eval-inpaint, inpaint
     "perception.inpainting.cli_export",  # export
