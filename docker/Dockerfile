@@ -58,7 +58,7 @@ ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 RUN pip install -q --index-url "${TORCH_INDEX}" torch==2.13.0
 
 # Sources, shipped samples and the baked-in weights (weights/inpaint.pt and its model card).
-COPY pyproject.toml constraints.txt README.md ./
+COPY pyproject.toml setup.py constraints.txt README.md ./
 COPY perception ./perception
 COPY planning ./planning
 COPY service ./service
