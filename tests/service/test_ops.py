@@ -404,3 +404,18 @@ def test_deployment_files_name_only_real_settings() -> None:
     assert container["ports"][0]["containerPort"] == s.port
     assert pod["metadata"]["annotations"]["prometheus.io/port"] == str(s.port)
     assert container["envFrom"][0]["configMapRef"]["name"] == kinds["ConfigMap"]["metadata"]["name"]
+
+
+def test_the_image_copies_what_the_install_needs() -> None:
+    """No container engine here: check statically that the Dockerfile's COPY lines bring
+    every file `pip install` reads (package discovery lives in setup.py) and every package."""
+    root = Path(__file__).resolve().parents[2]
+    text = (root / "docker" / "Dockerfile").read_text()
+    copied: set[str] = set()
+    for line in text.splitlines():
+        if line.startswith("COPY "):
+            copied |= {p.rstrip("/").removeprefix("./") for p in line.split()[1:-1]}
+    assert {"pyproject.toml", "setup.py", "constraints.txt", "README.md"} <= copied
+    assert {"perception", "planning", "service", "weights"} <= copied
+    ignored = (root / "docker" / "Dockerfile.dockerignore").read_text().split()
+    assert not {"setup.py", "pyproject.toml", "weights", "perception"} & set(ignored)
