@@ -36,7 +36,10 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         "train",
         help="train the inpainting network on BEV pairs (resumable)",
         description="Train the DeepFill v1 style semantic inpainting network on DIR/XX/*.npz "
-        "pairs. Writes RUN_DIR/checkpoint.pt, RUN_DIR/inpaint.pt (best export) and log.csv.",
+        "pairs. Writes RUN_DIR/checkpoint.pt, RUN_DIR/inpaint.pt (best export) and log.csv. "
+        "Data-parallel under torchrun (e.g. torchrun --standalone --nproc_per_node N "
+        "$(which imagine) train ...: gloo on the CPU, NCCL with --device cuda; see "
+        "docs/SCALE_OUT.md); a run resumes under any number of processes.",
     )
     p.add_argument(
         "--data", required=True, nargs="+",
@@ -45,13 +48,20 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", required=True, help="run directory for checkpoints and logs")
     p.add_argument("--epochs", type=positive_int, default=20, help="epochs in all (default 20)")
-    p.add_argument("--batch", type=positive_int, default=8, help="batch size (default 8)")
+    p.add_argument(
+        "--batch", type=positive_int, default=8,
+        help="global batch size (default 8); under torchrun split over the processes, so it "
+        "must be divisible by their number",
+    )
     p.add_argument(
         "--size", type=positive_int, default=128,
         help="working grid rows; the pairs are majority-pooled to it (default 128: 256 -> 128)",
     )
     p.add_argument("--resume", action="store_true", help="continue RUN_DIR/checkpoint.pt exactly")
-    p.add_argument("--device", default="cpu", help="torch device: cpu or cuda (default cpu)")
+    p.add_argument(
+        "--device", default="cpu",
+        help="torch device: cpu or cuda (default cpu; under torchrun cuda means cuda:LOCAL_RANK)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of init, data order and masks")
     p.add_argument(
         "--checkpoint-minutes", type=float, default=10.0,
@@ -138,6 +148,7 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> int:
+    from perception.distributed import from_env
     from perception.inpainting.config import InpaintConfig
     from perception.inpainting.train import RunOptions, TrainConfig, train
 
@@ -163,6 +174,8 @@ def _run_train(args: argparse.Namespace) -> int:
         bf16=args.bf16,
     )  # fmt: skip
     result = train(args.data, args.out, cfg, run, resume=args.resume)
+    if not from_env().is_main:
+        return 0  # under torchrun rank 0 reports for all
     last = result["rows"][-1] if result["rows"] else {}
     print(
         f"trained to step {result['step']} (epoch {result['epoch']}); last val mIoU "

@@ -16,6 +16,10 @@ A training sample at the working resolution (pooled by ``factor``, see ``resampl
 
 Every random choice comes from ``numpy.random.default_rng([seed, epoch, index])``, so a sample
 is the same whichever worker makes it and whether or not the run was resumed.
+
+Data-parallel training (``torchrun``): ``EpochBatchSampler(..., rank=, world=)`` yields each
+process its slice of the same global batches, so the order of samples, the number of steps
+and a checkpoint's (epoch, batch) position do not depend on the number of processes.
 """
 
 from __future__ import annotations
@@ -202,6 +206,9 @@ class PairDataset(Dataset):
 
     Items are indexed by ``(epoch, index)`` (or a plain index = epoch 0) and are dictionaries of
     tensors: ``classes`` (h, w) int64, ``mask`` (h, w) bool, ``target`` (h, w) int64 (0 = none).
+    A key ``(epoch, index, 1)`` is a *padding* sample: the same input, target all 0, so that it
+    adds nothing to any loss term or count (``EpochBatchSampler`` gives it to a process whose
+    slice of a short last batch is empty).
     """
 
     def __init__(
@@ -221,11 +228,13 @@ class PairDataset(Dataset):
     def __len__(self) -> int:
         return len(self.files)
 
-    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
-        epoch, index = key if isinstance(key, tuple) else (0, key)
+    def __getitem__(self, key: int | tuple[int, ...]) -> dict[str, torch.Tensor]:
+        epoch, index, *pad = key if isinstance(key, tuple) else (0, key)
         inp, mask, tgt = load_pair(self.files[index], self.target)
         rng = np.random.default_rng([self.seed, epoch, index]) if self.augment else None
         c, m, t = prepare_sample(inp, mask, tgt, self.factor, rng, self.mask_cfg, self.pool)
+        if pad and pad[0]:
+            t = np.zeros_like(t)
         return {
             "classes": torch.from_numpy(c.astype(np.int64)),
             "mask": torch.from_numpy(m),
@@ -233,20 +242,45 @@ class PairDataset(Dataset):
         }
 
 
-class EpochBatchSampler(Sampler[list[tuple[int, int]]]):
+class EpochBatchSampler(Sampler[list[tuple[int, ...]]]):
     """Batches of ``(epoch, index)`` keys for one epoch, shuffled by ``(seed, epoch)``,
-    starting at batch ``start`` (to resume mid-epoch without touching the skipped files)."""
+    starting at batch ``start`` (to resume mid-epoch without touching the skipped files).
 
-    def __init__(self, n: int, batch: int, seed: int, epoch: int, start: int = 0) -> None:
+    ``batch`` is the global batch. With ``world`` > 1 processes, process ``rank`` gets its
+    slice of every global batch: contiguous, as even as ``numpy.array_split`` makes it (a full
+    batch splits exactly when ``world`` divides ``batch``; a short last batch may not). A
+    process whose slice is empty gets one padding key ``(epoch, index, 1)`` (``PairDataset``:
+    no target, so no loss), so that every process takes part in every step. ``len`` and
+    ``start`` count global batches, whatever ``world`` is.
+    """
+
+    def __init__(
+        self, n: int, batch: int, seed: int, epoch: int, start: int = 0, rank: int = 0,
+        world: int = 1,
+    ) -> None:  # fmt: skip
+        if world < 1 or not 0 <= rank < world:
+            raise ValueError(f"rank {rank} of a world of {world}: need 0 <= rank < world")
         self.n, self.batch, self.seed, self.epoch, self.start = n, batch, seed, epoch, start
+        self.rank, self.world = rank, world
 
     def batches(self) -> list[list[tuple[int, int]]]:
+        """The global batches of the epoch (all of them, from batch 0)."""
         order = np.random.default_rng([self.seed, self.epoch, 7]).permutation(self.n)
         keys = [(self.epoch, int(i)) for i in order]
         return [keys[i : i + self.batch] for i in range(0, self.n, self.batch)]
 
-    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
-        yield from self.batches()[self.start :]
+    def shard(self, keys: list[tuple[int, int]]) -> list[tuple[int, ...]]:
+        """This process's slice of one global batch (a padding key when it is empty)."""
+        if self.world == 1:
+            return list(keys)
+        k, r = divmod(len(keys), self.world)
+        lo = self.rank * k + min(self.rank, r)
+        part: list[tuple[int, ...]] = list(keys[lo : lo + k + (self.rank < r)])
+        return part or [(*keys[0], 1)]
+
+    def __iter__(self) -> Iterator[list[tuple[int, ...]]]:
+        for keys in self.batches()[self.start :]:
+            yield self.shard(keys)
 
     def __len__(self) -> int:
         return max(0, -(-self.n // self.batch) - self.start)

@@ -14,6 +14,28 @@ Exact resumption: data order and random masks depend only on (seed, epoch, index
 epoch's DataLoader has its own generator, so the global torch RNG is touched only by the
 model's initialisation and the gradient penalty; its state is saved. A resumed run therefore
 matches an uninterrupted one for the same seed (on the same device and thread count).
+
+Data-parallel training: under ``torchrun --nproc_per_node N`` (``WORLD_SIZE`` > 1 in the
+environment; launch commands in docs/SCALE_OUT.md) every process joins a process group (gloo
+on the CPU, NCCL with ``--device cuda``, each process on ``cuda:LOCAL_RANK``) and trains the
+same network wrapped in DistributedDataParallel:
+
+* ``--batch`` is the *global* batch; it must be divisible by N. Every process takes its slice
+  of each global batch of ``EpochBatchSampler`` (a process with nothing in a short last batch
+  gets a padding sample that carries no loss), so sample order, step count and the
+  checkpoint's epoch / batch / step are global: a run resumes under any N (1 included).
+* The loss terms are ratios over the hole (known) cells of the whole batch; each process
+  computes its share of them over globally all-reduced counts and back-propagates N times it,
+  so DDP's gradient average is the single-process gradient of the global batch
+  (``perception.inpainting.losses``): N processes match one process on the same global batch
+  up to float rounding. Logged losses are all-reduced, i.e. those of the global batch.
+* Class counts and validation are sharded: each process reads every N-th file and the integer
+  counts (class cells, confusion matrix) are all-reduced, so every process derives the same
+  class weights and validation scores as one process would (and holds the same progress:
+  rows, best score), N times faster. Rank 0 alone writes ``checkpoint.pt``, ``inpaint.pt``
+  and ``log.csv`` and shows progress bars.
+* ``--adversarial`` is refused with N > 1: the WGAN-GP critic step (gradient penalty through
+  ``torch.autograd.grad``, random interpolates per batch) is not data-parallel here.
 """
 
 from __future__ import annotations
@@ -29,11 +51,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, Subset
 from tqdm import tqdm
 
+from perception import distributed
 from perception.atomic import atomic_write_text
 from perception.checkpoint import read_checkpoint, torch_save_atomic
+from perception.distributed import World
 from perception.inpainting.checkpoint import load_export, save_export, widen_inputs
 from perception.inpainting.config import NUM_CLASSES, InpaintConfig
 from perception.inpainting.data import (
@@ -52,6 +77,7 @@ from perception.inpainting.losses import (
     gradient_penalty,
     inpaint_losses,
     local_crops,
+    loss_counts,
 )
 from perception.inpainting.metrics import confusion, mean_iou, obstacle_scores
 from perception.inpainting.model import Critic, InpaintNet, complete
@@ -186,13 +212,21 @@ def _val_subset(files: list[Path], n: int) -> list[Path]:
 
 @torch.inference_mode()
 def validate(
-    model: InpaintNet, dataset: PairDataset, device: torch.device, batch: int, bf16: bool = False
+    model: InpaintNet, dataset: PairDataset, device: torch.device, batch: int, bf16: bool = False,
+    world: World = World(),
 ) -> tuple[float, float]:
-    """(mIoU, obstacle IoU) inside the hole at the working resolution, no random masks."""
+    """(mIoU, obstacle IoU) inside the hole at the working resolution, no random masks.
+
+    Several processes: each scores every ``world.size``-th pair and the confusion matrices
+    are summed (integer counts: exact), so every process returns the scores of the whole set.
+    """
     was_training = model.training
     model.eval()
     conf = np.zeros((20, 20), np.int64)
-    loader = DataLoader(dataset, batch_size=batch, shuffle=False)
+    part: Dataset = dataset
+    if world.distributed:
+        part = Subset(dataset, range(world.rank, len(dataset), world.size))
+    loader = DataLoader(part, batch_size=batch, shuffle=False)
     for b in loader:
         c, m, t = b["classes"].to(device), b["mask"].to(device), b["target"]
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
@@ -200,6 +234,7 @@ def validate(
         pred = complete(c, m, logits.float()).cpu()
         hole = (b["mask"] & (b["classes"] == 0)).numpy()
         conf += confusion(pred.numpy(), t.numpy(), hole)
+    conf = distributed.all_reduce_sum(torch.from_numpy(conf), world).numpy()
     model.train(was_training)
     return mean_iou(conf), obstacle_scores(conf)["obstacle_iou"]
 
@@ -231,12 +266,16 @@ def _names(data: str | Path | Sequence[str | Path]) -> str:
 
 @dataclass
 class _Nets:
-    """The networks and optimisers of one run (critics only with ``cfg.adversarial``)."""
+    """The networks and optimisers of one run (critics only with ``cfg.adversarial``).
+
+    ``ddp``: ``model`` wrapped in DistributedDataParallel when several processes train (the
+    training forward goes through it; checkpoints, exports and validation use ``model``)."""
 
     model: InpaintNet
     opt: torch.optim.Optimizer
     critics: torch.nn.ModuleDict | None = None
     opt_d: torch.optim.Optimizer | None = None
+    ddp: torch.nn.Module | None = None
 
 
 @dataclass
@@ -253,8 +292,8 @@ class _Progress:
     seconds: float = 0.0
 
 
-def _device(run: RunOptions) -> torch.device:
-    device = torch.device(run.device)
+def _device(run: RunOptions, world: World = World()) -> torch.device:
+    device = distributed.device_for(run.device, world)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: no CUDA device is available")
     if run.threads is not None:
@@ -285,6 +324,22 @@ def _open_run(
     return replace(cfg, model=model_cfg), None, init_model
 
 
+def _check_world(cfg: TrainConfig, world: World) -> None:
+    """Refuse what data-parallel training cannot do exactly (nothing to check for one process)."""
+    if not world.distributed:
+        return
+    if cfg.batch % world.size:
+        raise ValueError(
+            f"--batch {cfg.batch} is the global batch: it must be divisible by the "
+            f"{world.size} training processes (torchrun --nproc_per_node x --nnodes)"
+        )
+    if cfg.adversarial:
+        raise ValueError(
+            f"--adversarial is not supported with {world.size} processes (its WGAN-GP critic "
+            "step is not data-parallel): train it with one process"
+        )
+
+
 def _build_nets(
     cfg: TrainConfig, init_model: torch.nn.Module | None, device: torch.device, bf16: bool
 ) -> _Nets:
@@ -313,9 +368,14 @@ def _build_nets(
 
 
 def _fresh_progress(
-    cfg: TrainConfig, train_files: list[Path], factor: int, progress: bool
+    cfg: TrainConfig, train_files: list[Path], factor: int, progress: bool,
+    world: World = World(),
 ) -> _Progress:
-    counts = class_counts(train_files, factor, cfg.target, progress=progress, pool=cfg.model.pool)
+    """A new run's start: its class weights. Several processes: each counts every
+    ``world.size``-th file and the integer counts are summed, so all derive the same weights."""
+    mine = train_files[world.rank :: world.size]
+    counts = class_counts(mine, factor, cfg.target, progress=progress, pool=cfg.model.pool)
+    counts = distributed.all_reduce_sum(torch.from_numpy(counts), world).numpy()
     weights = class_weights(
         counts, "median_freq" if cfg.weighting == "median_freq" else "inv_sqrt",
         clip=(0.1, cfg.weight_clip),
@@ -403,17 +463,28 @@ def _adversarial_step(
 
 def _train_step(
     nets: _Nets, cfg: TrainConfig, batch: dict[str, torch.Tensor], weights: torch.Tensor,
-    lr: float, device: torch.device, bf16: bool,
+    lr: float, device: torch.device, bf16: bool, world: World = World(),
 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
     """One optimiser step on a batch (classes, mask, target (B, H, W)) -> (the loss terms as
-    logged, ``total`` without the adversarial part; the loss that was minimised)."""
+    logged, ``total`` without the adversarial part; the loss that was minimised).
+
+    Several processes: ``batch`` is this process's slice of the global batch; the loss terms
+    are its shares over the all-reduced counts (``losses.loss_counts``), ``world.size`` times
+    their sum is back-propagated through DDP (which averages the gradients over the
+    processes), and the returned terms are all-reduced: those of the global batch."""
     c = batch["classes"].to(device, non_blocking=True)
     m = batch["mask"].to(device, non_blocking=True)
     t = batch["target"].to(device, non_blocking=True)
+    forward = nets.model if nets.ddp is None else nets.ddp
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-        outp = nets.model(c, m)
+        outp = forward(c, m)
     outp = type(outp)(outp.coarse.float(), outp.refined.float())
-    terms = inpaint_losses(outp, c, m, t, weights, cfg.known_weight, cfg.obstacle_weight)
+    counts = None
+    if world.distributed:
+        counts = distributed.all_reduce_sum(loss_counts(c, m, t, weights), world)
+    terms = inpaint_losses(
+        outp, c, m, t, weights, cfg.known_weight, cfg.obstacle_weight, counts=counts
+    )
     total = terms["total"]
     if cfg.adversarial:
         g_adv, adv_terms = _adversarial_step(nets, cfg, outp.refined, c, m, t)
@@ -422,10 +493,15 @@ def _train_step(
     for group in nets.opt.param_groups:
         group["lr"] = lr
     nets.opt.zero_grad(set_to_none=True)
-    total.backward()
+    (total * world.size if world.distributed else total).backward()
     if cfg.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(nets.model.parameters(), cfg.grad_clip)
     nets.opt.step()
+    if world.distributed:
+        keys = list(terms)
+        shares = torch.stack([terms[k].detach().float() for k in keys])
+        terms = dict(zip(keys, distributed.all_reduce_sum(shares, world).unbind(), strict=True))
+        total = terms["total"]
     return terms, total
 
 
@@ -468,11 +544,26 @@ def train(
     network's configuration is taken from that file, optimiser and class weights start fresh.
     Checkpoints (``out/checkpoint.pt``) every ``run.checkpoint_minutes`` and at the end; the
     best validation epoch is exported as ``out/inpaint.pt``; ``out/log.csv`` per epoch.
+
+    Under torchrun (``WORLD_SIZE`` > 1) this is one of the data-parallel processes (module
+    docstring): ``cfg.batch`` is the global batch, rank 0 writes the files, and every process
+    returns the same result. A process group the caller initialised is used as it is.
     """
-    out = Path(out)
+    world = distributed.from_env()
+    device = _device(run, world)
+    with distributed.session(device, world):
+        return _train(data, Path(out), cfg, run, resume, device, world)
+
+
+def _train(
+    data: str | Path | Sequence[str | Path], out: Path, cfg: TrainConfig, run: RunOptions,
+    resume: bool, device: torch.device, world: World,
+) -> dict[str, Any]:
     ckpt_path = out / "checkpoint.pt"
-    device = _device(run)
+    main = world.is_main
+    show = run.progress and main
     cfg, state, init_model = _open_run(ckpt_path, cfg, resume)
+    _check_world(cfg, world)
 
     train_files, val_files = split_pairs(data, cfg.val_sequences)
     if not train_files:
@@ -486,9 +577,12 @@ def train(
 
     nets = _build_nets(cfg, init_model, device, run.bf16)
     if state is None:
-        p = _fresh_progress(cfg, train_files, factor, run.progress)
+        p = _fresh_progress(cfg, train_files, factor, show, world)
     else:
         p = _restore(state, nets, device)
+    if world.distributed:
+        ids = [device.index] if device.type == "cuda" else None
+        nets.ddp = DistributedDataParallel(nets.model, device_ids=ids)
     weights_dev = p.weights.to(device)
     meta = {
         "name": "deepfill-v1-semantic",
@@ -507,21 +601,25 @@ def train(
         train_files, factor, cfg.target, True, cfg.seed, cfg.masks, cfg.model.pool
     )
     val_set = PairDataset(val_files, factor, cfg.target, augment=False, pool=cfg.model.pool)
-    out.mkdir(parents=True, exist_ok=True)
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
 
     def elapsed() -> float:
         return p.seconds + (time.monotonic() - t_start)
 
     def save() -> None:
-        _save_state(ckpt_path, cfg, meta, nets, p, elapsed(), device)
+        if main:
+            _save_state(ckpt_path, cfg, meta, nets, p, elapsed(), device)
 
     last_save = t_start
     nets.model.train()
     stopped = run.max_steps is not None and p.step >= run.max_steps
     n_batches = -(-len(train_set) // cfg.batch)
     while p.epoch < cfg.epochs and not stopped:
-        sampler = EpochBatchSampler(len(train_set), cfg.batch, cfg.seed, p.epoch, p.batch_in_epoch)
+        sampler = EpochBatchSampler(
+            len(train_set), cfg.batch, cfg.seed, p.epoch, p.batch_in_epoch, world.rank, world.size
+        )
         loader = DataLoader(
             train_set,
             batch_sampler=sampler,
@@ -530,12 +628,12 @@ def train(
             pin_memory=device.type == "cuda",
         )
         bar = tqdm(
-            loader, desc=f"epoch {p.epoch + 1}/{cfg.epochs}", disable=not run.progress,
+            loader, desc=f"epoch {p.epoch + 1}/{cfg.epochs}", disable=not show,
             initial=p.batch_in_epoch, total=p.batch_in_epoch + len(sampler), leave=False,
         )
         for b in bar:
             lr = lr_at(cfg, p.step, cfg.epochs * n_batches)
-            terms, total = _train_step(nets, cfg, b, weights_dev, lr, device, run.bf16)
+            terms, total = _train_step(nets, cfg, b, weights_dev, lr, device, run.bf16, world)
             p.step += 1
             p.batch_in_epoch += 1
             for k, v in terms.items():
@@ -545,7 +643,7 @@ def train(
             if run.max_steps is not None and p.step >= run.max_steps:
                 stopped = True
                 break
-            if time.monotonic() - last_save >= run.checkpoint_minutes * 60:
+            if main and time.monotonic() - last_save >= run.checkpoint_minutes * 60:
                 save()
                 last_save = time.monotonic()
         bar.close()
@@ -553,25 +651,28 @@ def train(
             break  # mid-epoch stop: the checkpoint below carries the partial epoch
         val = (float("nan"), float("nan"))
         if len(val_set):
-            val = validate(nets.model, val_set, device, cfg.batch, run.bf16)
+            val = validate(nets.model, val_set, device, cfg.batch, run.bf16, world)
         row = _epoch_row(p, elapsed(), val, len(val_set))
         p.rows.append(row)
         picked = val[1] if cfg.select == "obstacle_iou" else val[0]
         score = picked if math.isfinite(picked) else None
         if score is None or score > p.best:
             p.best = score if score is not None else p.best
-            save_export(
-                out / "inpaint.pt", nets.model, cfg.model,
-                {**meta, "epoch": p.epoch + 1, "step": p.step, "val_miou": _fmt(val[0])},
-            )
+            if main:
+                save_export(
+                    out / "inpaint.pt", nets.model, cfg.model,
+                    {**meta, "epoch": p.epoch + 1, "step": p.step, "val_miou": _fmt(val[0])},
+                )
         p.epoch += 1
         p.batch_in_epoch = 0
         p.sums = {}
-        _write_log(out / "log.csv", p.rows)
-        if run.progress:
+        if main:
+            _write_log(out / "log.csv", p.rows)
+        if show:
             tqdm.write(
                 f"epoch {p.epoch}: loss {row['loss_total']} val mIoU {row['val_miou']} "
                 f"obstacle IoU {row['val_obstacle_iou']}"
             )
     save()
+    distributed.barrier(world)  # whichever process returns first, the files are written
     return {"rows": p.rows, "step": p.step, "epoch": p.epoch, "best_miou": p.best}

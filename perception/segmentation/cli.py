@@ -6,6 +6,11 @@
 Writes RUN/latest.pth (training checkpoint, resumable), RUN/log.csv, RUN/data.json (the
 frames trained on), RUN/segmenter.pt (the small inference file, ``export_segmenter``) and,
 when validation frames exist, RUN/metrics.json (mIoU per class on them).
+
+Data-parallel under torchrun (``torchrun --standalone --nproc_per_node N $(which imagine)
+train-seg ...``; docs/SCALE_OUT.md): ``--batch-size`` is the global batch, every process
+trains (``perception.segmentation.train``), then rank 0 alone writes data.json, exports and
+scores the validation frames.
 """
 
 from __future__ import annotations
@@ -59,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="resize factor of the images before cropping; the exported segmenter "
                    "runs at it (default 0.5: 1242x375 -> 621x188)")
     p.add_argument("--batch-size", type=positive_int, default=8, help="crops per iteration "
-                   "(default 8)")
+                   "(default 8; under torchrun the global batch, divisible by the processes)")
     p.add_argument("--optimizer", choices=("sgd", "adamw"), default="adamw",
                    help="sgd (momentum 0.9, the public recipe) or adamw (default: faster from "
                    "scratch on a small CPU budget)")
@@ -95,6 +100,7 @@ def _even(items: list, n: int | None) -> list:
 
 
 def run_train_seg(args: argparse.Namespace) -> int:
+    from perception.distributed import from_env
     from perception.segmentation.evaluate import evaluate_segmenter, sequence_pairs
     from perception.segmentation.segmenter import Segmenter, export_segmenter
     from perception.segmentation.train import TrainConfig, train
@@ -130,12 +136,16 @@ def run_train_seg(args: argparse.Namespace) -> int:
         progress=not args.no_progress, scale=args.scale, ignore_none=False, jitter=args.jitter,
         threads=args.threads, randomize=args.randomize, init=args.init,
     )
-    atomic_write_json(data_json, {"data": str(args.data), "sequences": sequences,
-                                  "n_images": len(pairs), "frames": frames})
-    print(f"train-seg: {len(pairs)} images from sequences {', '.join(sequences)}, "
-          f"{iters} iterations of {args.batch_size} crops {args.size[0]}x{args.size[1]} "
-          f"at scale {args.scale:g}")
+    main = from_env().is_main  # under torchrun: rank 0 writes, exports and scores
+    if main:
+        atomic_write_json(data_json, {"data": str(args.data), "sequences": sequences,
+                                      "n_images": len(pairs), "frames": frames})
+        print(f"train-seg: {len(pairs)} images from sequences {', '.join(sequences)}, "
+              f"{iters} iterations of {args.batch_size} crops {args.size[0]}x{args.size[1]} "
+              f"at scale {args.scale:g}")
     train(cfg, pairs)
+    if not main:
+        return 0
     import torch
 
     state = torch.load(ckpt, map_location="cpu", weights_only=True)

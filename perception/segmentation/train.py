@@ -22,6 +22,19 @@ same layout as the public checkpoints (``model_state``, ``optimizer_state``,
 must not change on resume), so ``load_deeplabv3plus(path, num_classes=20)`` reads it; rerunning
 the command resumes from it. ``OUT/log.csv`` gets one row per ``log_every`` iterations
 (iteration, loss, learning rate, elapsed seconds).
+
+Data-parallel under ``torchrun --nproc_per_node N`` (``WORLD_SIZE`` > 1; gloo on the CPU, NCCL
+with ``device="cuda"``, each process on ``cuda:LOCAL_RANK``; docs/SCALE_OUT.md):
+``batch_size`` is the global batch (divisible by N). Every process draws the whole global
+batch from the iteration's random stream, exactly as one process does (crops are cheap next
+to the network), and trains on its slice; batch normalisation is synchronised over the
+processes (``perception.distributed.sync_batchnorm``: ``torch.nn.SyncBatchNorm`` on CUDA, an
+all-reduce version on the CPU), the ASPP dropout mask is the global batch's
+(``distributed.global_dropout``), and each process's loss is its summed cross-entropy over the
+globally all-reduced count of scored pixels, back-propagated N times (DDP averages
+gradients), so N processes follow one process on the same global batch up to float rounding.
+Rank 0 alone writes ``latest.pth`` and ``log.csv``; the checkpoint holds the plain network,
+so a run resumes under any N.
 """
 
 from __future__ import annotations
@@ -30,6 +43,7 @@ import argparse
 import csv
 import time
 from collections.abc import Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -38,10 +52,14 @@ import cv2
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
+from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from perception import distributed
 from perception.atomic import atomic_path
 from perception.checkpoint import load_checkpoint
+from perception.distributed import World
 from perception.labels import NUM_TRAIN, raw_to_train
 from perception.normalize import IMAGENET_MEAN, IMAGENET_STD
 from perception.segmentation.augment import randomize
@@ -51,7 +69,8 @@ from perception.segmentation.deeplab import (
     load_deeplabv3plus,
 )
 
-__all__ = ["TrainConfig", "find_pairs", "load_pairs", "read_pair", "train", "main", "LOG_FIELDS"]
+__all__ = ["TrainConfig", "find_pairs", "load_pairs", "read_pair", "train", "step_loss", "main",
+           "LOG_FIELDS"]
 
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 _POLY_POWER = 0.9
@@ -213,31 +232,65 @@ def _log_rows(path: Path, start: int) -> list[dict[str, str]]:
                 and int(r["iter"]) <= start]
 
 
+def step_loss(forward: nn.Module, x: torch.Tensor, y: torch.Tensor, ignore: int,
+              world: World = World()) -> tuple[torch.Tensor, torch.Tensor]:
+    """-> (the loss to back-propagate, the global batch's mean loss, detached).
+
+    One process: the mean cross-entropy over the pixels not ``ignore``. Several (``x``, ``y``
+    this process's slice, ``forward`` the DDP model): the mean over the global batch is a
+    ratio, so this process's share is its summed cross-entropy over the all-reduced count of
+    scored pixels; the shares add up to the global mean, and ``world.size`` times the share is
+    back-propagated because DDP averages the gradients over the processes."""
+    if not world.distributed:
+        loss = F.cross_entropy(forward(x), y, ignore_index=ignore)
+        return loss, loss.detach()
+    count = distributed.all_reduce_sum((y != ignore).sum().float(), world)
+    share = F.cross_entropy(forward(x), y, ignore_index=ignore, reduction="sum") / count
+    return share * world.size, distributed.all_reduce_sum(share.detach(), world)
+
+
 def train(cfg: TrainConfig, pairs: Sequence[tuple[Path, Path]] | None = None) -> Path:
     """Train (or resume) until ``cfg.iters``; returns the checkpoint path.
 
     ``pairs`` (image, label) paths; default ``find_pairs(cfg.images, cfg.labels)``.
+    Under torchrun this is one of the data-parallel processes (module docstring).
     """
+    world = distributed.from_env()
+    device = distributed.device_for(cfg.device, world)
+    with distributed.session(device, world):
+        return _train(cfg, pairs, device, world)
+
+
+def _train(cfg: TrainConfig, pairs: Sequence[tuple[Path, Path]] | None, device: torch.device,
+           world: World) -> Path:
     if pairs is None:
         if cfg.images is None or cfg.labels is None:
             raise ValueError("train: give image and label folders or a list of pairs")
         pairs = find_pairs(cfg.images, cfg.labels)
     if not pairs:
         raise ValueError("train: no training pairs")
+    if cfg.batch_size % world.size:
+        raise ValueError(f"batch size {cfg.batch_size} is the global batch: it must be divisible "
+                         f"by the {world.size} training processes")
+    main, show = world.is_main, cfg.progress and world.is_main
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
-    data = load_pairs(pairs, cfg.scale, cfg.progress)
-    cfg.out.mkdir(parents=True, exist_ok=True)
+    data = load_pairs(pairs, cfg.scale, show)
+    if main:
+        cfg.out.mkdir(parents=True, exist_ok=True)
     ckpt = cfg.out / "latest.pth"
     log_path = cfg.out / "log.csv"
     torch.manual_seed(cfg.seed)
-    device = torch.device(cfg.device)
-    model = build_deeplabv3plus("mobilenet", cfg.num_classes, cfg.output_stride).to(device)
-    if cfg.init is not None and not ckpt.is_file():
+    model: nn.Module = build_deeplabv3plus("mobilenet", cfg.num_classes, cfg.output_stride)
+    model = model.to(device)
+    resuming = ckpt.is_file()
+    if cfg.init is not None and not resuming:
         init = load_deeplabv3plus(cfg.init, "mobilenet", num_classes=cfg.num_classes,
                                   output_stride=cfg.output_stride)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v
                                for k, v in init.state_dict().items()})
+    if world.distributed:
+        model = distributed.global_dropout(distributed.sync_batchnorm(model, device))
     opt: torch.optim.Optimizer
     if cfg.optimizer == "adamw":
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -245,26 +298,34 @@ def train(cfg: TrainConfig, pairs: Sequence[tuple[Path, Path]] | None = None) ->
         opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=0.9,
                               weight_decay=cfg.weight_decay)
     start, elapsed0 = 0, 0.0
-    if ckpt.is_file():
+    if resuming:
         state = load_checkpoint(ckpt, map_location=device, safe_globals=CHECKPOINT_SAFE_GLOBALS)
         _check_resume(state.get("train_config"), cfg, ckpt)
         model.load_state_dict(state["model_state"])
         opt.load_state_dict(state["optimizer_state"])
         start = int(state["cur_itrs"])
         elapsed0 = float(state.get("train_seconds", 0.0))
-    rows = _log_rows(log_path, start)
-    with atomic_path(log_path) as tmp, open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-        w.writeheader()
-        w.writerows({k: r.get(k, "") for k in LOG_FIELDS} for r in rows)
-    loss_fn = nn.CrossEntropyLoss(ignore_index=0 if cfg.ignore_none else -100)
+    if main:
+        rows = _log_rows(log_path, start)
+        with atomic_path(log_path) as tmp, open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            w.writeheader()
+            w.writerows({k: r.get(k, "") for k in LOG_FIELDS} for r in rows)
+    forward: nn.Module = model
+    if world.distributed:
+        ids = [device.index] if device.type == "cuda" else None
+        forward = DistributedDataParallel(model, device_ids=ids)
+    ignore = 0 if cfg.ignore_none else -100
+    share = cfg.batch_size // world.size
+    mine = slice(world.rank * share, (world.rank + 1) * share)
     model.train()
     loss_value = float("nan")
     t0 = time.perf_counter()
     bar = tqdm(range(start, cfg.iters), initial=start, total=cfg.iters, desc="train seg",
-               disable=not cfg.progress)
-    with open(log_path, "a", newline="") as log:
-        writer = csv.writer(log)
+               disable=not show)
+    with ExitStack() as files:
+        log = files.enter_context(open(log_path, "a", newline="")) if main else None
+        writer = csv.writer(log) if log is not None else None
         for it in bar:
             # One random stream per iteration: a resumed run samples what a fresh one would.
             x, y = _sample(data, np.random.default_rng([cfg.seed, it]), cfg)
@@ -272,18 +333,21 @@ def train(cfg: TrainConfig, pairs: Sequence[tuple[Path, Path]] | None = None) ->
             lr = cfg.lr * (1.0 - it / cfg.iters) ** _POLY_POWER
             for group in opt.param_groups:
                 group["lr"] = lr
-            loss = loss_fn(model(x.to(device)), y.to(device))
+            if world.distributed:  # this process's slice of the global batch
+                x, y = x[mine], y[mine]
+            minimised, loss = step_loss(forward, x.to(device), y.to(device), ignore, world)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            minimised.backward()
             opt.step()
-            loss_value = float(loss.detach())
+            loss_value = float(loss)
             bar.set_postfix(loss=f"{loss_value:.3f}")
             done = it + 1
             seconds = elapsed0 + time.perf_counter() - t0
-            if done % cfg.log_every == 0 or done == cfg.iters:
+            if log is not None and writer is not None and (done % cfg.log_every == 0
+                                                           or done == cfg.iters):
                 writer.writerow([done, f"{loss_value:.5f}", f"{lr:.6g}", f"{seconds:.1f}"])
                 log.flush()
-            if done % cfg.save_every == 0 or done == cfg.iters:
+            if main and (done % cfg.save_every == 0 or done == cfg.iters):
                 with atomic_path(ckpt) as tmp:
                     torch.save({"cur_itrs": done, "model_state": model.state_dict(),
                                 "optimizer_state": opt.state_dict(),
@@ -292,6 +356,7 @@ def train(cfg: TrainConfig, pairs: Sequence[tuple[Path, Path]] | None = None) ->
                                 "best_score": 0.0, "train_loss": loss_value,
                                 "train_seconds": seconds, "train_config": cfg.resume_state()},
                                tmp)
+    distributed.barrier(world)  # whichever process returns first, the checkpoint is written
     return ckpt
 
 
@@ -318,7 +383,9 @@ def main(argv: list[str] | None = None) -> int:
                           batch_size=a.batch_size, crop=tuple(a.crop), lr=a.lr,
                           output_stride=a.output_stride, save_every=a.save_every, seed=a.seed,
                           device=a.device, progress=not a.no_progress)
-        print(train(cfg))
+        ckpt = train(cfg)
+        if distributed.from_env().is_main:
+            print(ckpt)
     except ValueError as e:
         ap.exit(2, f"error: {e}\n")
     return 0
