@@ -234,7 +234,21 @@ def _load_inputs(
 
         scene = make_demo()
         demo_maps = scene.maps()
-        return demo_maps, scene.gt, {"demo": True, "scene": scene}, demo_maps["input"], {}
+        source: dict = {"demo": True, "scene": scene}
+        probs: dict[str, np.ndarray] = {}
+        inpainted = _demo_inpainted(scene.input, scene.mask)
+        if isinstance(inpainted, str):
+            source["inpainted"] = f"skipped: {inpainted}"
+            print(f"eval-planning --demo: no inpainted map ({inpainted})", file=sys.stderr)
+        else:
+            classes, prob, version = inpainted
+            demo_maps["inpainted"] = classes
+            probs["inpainted"] = prob
+            source["inpainted"] = (
+                f"the shipped inpainting weights (version {version}), run on the demo's "
+                "0.23 m cells as if they were the 0.2 m cells they were trained on"
+            )
+        return demo_maps, scene.gt, source, demo_maps["input"], probs
     if not args.gt:
         raise ValueError("--gt FILE is required (or --demo)")
     if not args.map:
@@ -270,6 +284,36 @@ def _load_inputs(
             )
     source = {"demo": False, "gt": args.gt, "maps": dict(pairs), "observed": args.observed}
     return maps, gt, source, observed, probs
+
+
+def _demo_figure(name: str, classes: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """A demo map as a titled RGB figure (3x upscaled) with a legend of the classes it shows."""
+    from perception.labels import INPAINT_RGB, TRAIN_NAMES, TRAIN_RGB, UNKNOWN_RGB
+    from planning.evaluate import titled
+
+    img = np.repeat(np.repeat(render_bev(classes, mask), 3, axis=0), 3, axis=1)
+    present = [int(c) for c in np.unique(classes) if c > 0]
+    legend = [(TRAIN_NAMES[c], tuple(int(v) for v in TRAIN_RGB[c])) for c in present]
+    if (classes == 0).any():
+        legend.append(("unknown", UNKNOWN_RGB))
+        if mask is not None and (mask & (classes == 0)).any():
+            legend.append(("to inpaint", INPAINT_RGB))
+    return titled(img, f"demo map: {name}", legend)
+
+
+def _demo_inpainted(
+    classes: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, str] | str:
+    """The shipped inpainter on the demo's input -> (classes (H, W) uint8, obstacle probability
+    (H, W) float32, weights version), or why it could not run (no torch, no weights)."""
+    try:
+        from perception.inpainting.infer import Inpainter
+
+        inp = Inpainter.default()
+    except (ImportError, FileNotFoundError, ValueError) as exc:
+        return str(exc).splitlines()[0]
+    res = inp(classes, mask)
+    return res.classes, res.obstacle_prob, str(inp.version)
 
 
 def _trial_sets(
@@ -364,9 +408,9 @@ def run_eval_planning(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if source.get("demo"):
         scene = source.pop("scene")
-        for name, classes in {**scene.maps(), "gt": scene.gt}.items():
+        for name, classes in {**maps, "gt": scene.gt}.items():
             mask = scene.mask if name == "input" else None
-            write_png(out / f"demo_{safe_name(name)}.png", render_bev(classes, mask))
+            write_png(out / f"demo_{safe_name(name)}.png", _demo_figure(name, classes, mask))
     save_trials(out / "trials.json", sets.values())
 
     tables: list[str] = []
@@ -407,8 +451,10 @@ def run_eval_planning(args: argparse.Namespace) -> int:
             title = f"Random start, {len(trials)} trials"
         tables.append(markdown_table(summaries, title, planner=planner_name))
         for name, rs in results.items():
+            reached = sum(r.reached for r in rs)
             write_paths_png(
-                out / f"paths_{mode.value}_{safe_name(name)}.png", beliefs[name], rs, trials
+                out / f"paths_{mode.value}_{safe_name(name)}.png", beliefs[name], rs, trials,
+                title=f"{name}: {desc}, {reached}/{len(rs)} trials reached ({planner_name})",
             )
         doc["modes"][mode.value] = {
             "summary": {name: s.to_dict() for name, s in summaries.items()},

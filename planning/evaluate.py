@@ -32,6 +32,8 @@ __all__ = [
     "markdown_table",
     "draw_paths",
     "write_paths_png",
+    "titled",
+    "PATHS_LEGEND",
     "safe_name",
 ]
 
@@ -231,11 +233,64 @@ def draw_paths(
     return img
 
 
+PATHS_LEGEND: tuple[tuple[str, tuple[int, int, int]], ...] = (
+    ("free", _FREE),
+    ("believed obstacle", _OBST),
+    ("discovered obstacle", _DISCOVERED),
+    ("path (reached)", _PATH_OK),
+    ("path (failed)", _PATH_FAIL),
+    ("start", _START),
+    ("goal", _GOAL),
+)
+"""What ``draw_paths`` colours mean, in the order the legend shows them."""
+
+
+def titled(img: np.ndarray, title: str, legend: Sequence[tuple[str, tuple[int, int, int]]] = ()
+           ) -> np.ndarray:
+    """(H, W, 3) uint8 RGB figure -> the same with a title strip above and, when ``legend``
+    (label, RGB) pairs are given, a legend strip of colour swatches below (wrapped to the
+    figure's width)."""
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.45
+    w = img.shape[1]
+    top = np.full((26, w, 3), 255, np.uint8)
+    cv2.putText(top, title, (6, 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    rows: list[list[tuple[str, tuple[int, int, int], int]]] = [[]]
+    x = 6
+    for label, rgb in legend:
+        (tw, _), _ = cv2.getTextSize(label, font, scale, 1)
+        item = 14 + 4 + tw + 14
+        if x + item > w and rows[-1]:
+            rows.append([])
+            x = 6
+        rows[-1].append((label, rgb, x))
+        x += item
+    parts = [top, img]
+    if legend:
+        bottom = np.full((22 * len(rows) + 4, w, 3), 255, np.uint8)
+        for i, row in enumerate(rows):
+            y = 4 + 22 * i
+            for label, rgb, x0 in row:
+                cv2.rectangle(bottom, (x0, y + 3), (x0 + 13, y + 16), tuple(int(v) for v in rgb), -1)
+                cv2.rectangle(bottom, (x0, y + 3), (x0 + 13, y + 16), (120, 120, 120), 1)
+                cv2.putText(bottom, label, (x0 + 18, y + 15), font, scale, (0, 0, 0), 1,
+                            cv2.LINE_AA)
+        parts.append(bottom)
+    return np.ascontiguousarray(np.concatenate(parts, axis=0))
+
+
 def write_paths_png(
-    path: str | Path, belief: np.ndarray, results: Sequence[TrialResult], trials: TrialSet
+    path: str | Path,
+    belief: np.ndarray,
+    results: Sequence[TrialResult],
+    trials: TrialSet,
+    title: str | None = None,
 ) -> None:
-    """``draw_paths`` written atomically as a PNG."""
-    write_png(path, draw_paths(belief, results, trials))
+    """``draw_paths`` written atomically as a PNG; with ``title``, titled and with the legend
+    (``PATHS_LEGEND``)."""
+    img = draw_paths(belief, results, trials)
+    if title is not None:
+        img = titled(img, title, PATHS_LEGEND)
+    write_png(path, img)
 
 
 def safe_name(name: str) -> str:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from perception.atomic import atomic_save_npz
+from perception.inpainting.infer import default_weights
 from perception.labels import OBSTACLE_TRAIN
 from perception.render import render_bev, write_png
 from planning.demo import make_demo, nearest_label_fill
@@ -105,12 +106,18 @@ def test_cli_demo_writes_everything(tmp_path, capsys) -> None:
     assert rc == 0
     printed = capsys.readouterr().out
     assert printed.count("| path steps (moves) |") == 2  # both start modes
-    assert "| | input | nearest-fill | GT |" in printed
+    # The project's point: the shipped inpainter's map is a column when its weights exist.
+    shipped = default_weights().is_file()
+    names = ["input", "nearest-fill", *(["inpainted"] if shipped else []), "GT"]
+    assert "| | " + " | ".join(names) + " |" in printed
     assert printed == (out / "table.md").read_text()
     doc = json.loads((out / "results.json").read_text())
     assert set(doc["modes"]) == {"fixed", "random"}
+    assert doc["source"]["inpainted"].startswith("the shipped" if shipped else "skipped")
+    if shipped:
+        assert (out / "demo_inpainted.png").is_file()
     for mode in doc["modes"].values():
-        assert set(mode["summary"]) == {"input", "nearest-fill", "GT"}
+        assert set(mode["summary"]) == set(names)
         assert mode["summary"]["GT"]["replans"]["mean"] in (0.0, None)
         assert all(len(v) == 4 for v in mode["trials"].values())
     paths = json.loads((out / "paths.json").read_text())
@@ -118,9 +125,11 @@ def test_cli_demo_writes_everything(tmp_path, capsys) -> None:
     sets = load_trials(out / "trials.json")
     assert {len(s) for s in sets.values()} == {4}
     for mode in ("fixed", "random"):
-        for name in ("input", "nearest-fill", "GT"):
+        for name in names:
             img = cv2.imread(str(out / f"paths_{mode}_{name}.png"))
-            assert img is not None and img.shape[:2] == (700, 580)
+            # The 700 x 580 drawing with a title strip above and a legend below.
+            assert img is not None and img.shape[1] == 580 and img.shape[0] > 700 + 26
+            assert (img[:26, 540:] == 255).all() and (img[:26, :200] < 128).any()  # title text
 
 
 def test_cli_trials_file_is_reused(tmp_path, capsys) -> None:
