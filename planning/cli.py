@@ -235,7 +235,7 @@ def _load_inputs(
         scene = make_demo()
         demo_maps = scene.maps()
         source: dict = {"demo": True, "scene": scene}
-        probs: dict[str, np.ndarray] = {}
+        demo_probs: dict[str, np.ndarray] = {}
         inpainted = _demo_inpainted(scene.input, scene.mask)
         if isinstance(inpainted, str):
             source["inpainted"] = f"skipped: {inpainted}"
@@ -243,12 +243,12 @@ def _load_inputs(
         else:
             classes, prob, version = inpainted
             demo_maps["inpainted"] = classes
-            probs["inpainted"] = prob
+            demo_probs["inpainted"] = prob
             source["inpainted"] = (
                 f"the shipped inpainting weights (version {version}), run on the demo's "
                 "0.23 m cells as if they were the 0.2 m cells they were trained on"
             )
-        return demo_maps, scene.gt, source, demo_maps["input"], probs
+        return demo_maps, scene.gt, source, demo_maps["input"], demo_probs
     if not args.gt:
         raise ValueError("--gt FILE is required (or --demo)")
     if not args.map:
@@ -293,7 +293,10 @@ def _demo_figure(name: str, classes: np.ndarray, mask: np.ndarray | None) -> np.
 
     img = np.repeat(np.repeat(render_bev(classes, mask), 3, axis=0), 3, axis=1)
     present = [int(c) for c in np.unique(classes) if c > 0]
-    legend = [(TRAIN_NAMES[c], tuple(int(v) for v in TRAIN_RGB[c])) for c in present]
+    legend: list[tuple[str, tuple[int, int, int]]] = []
+    for c in present:
+        r, g, b = (int(v) for v in TRAIN_RGB[c])
+        legend.append((TRAIN_NAMES[c], (r, g, b)))
     if (classes == 0).any():
         legend.append(("unknown", UNKNOWN_RGB))
         if mask is not None and (mask & (classes == 0)).any():
