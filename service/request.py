@@ -322,5 +322,8 @@ def run_job(job: PlanJob, models: Models, grid: GridSpec) -> tuple[bytes, str, d
         assert panel is not None  # rendered above for PNG
         return panel, "image/png", headers
     timer.ms["total"] = (time.perf_counter() - t0) * 1e3
+    # The same stage timings as the body's timings_ms, in a header the metrics middleware
+    # reads without parsing the body.
+    headers["X-Timings-Ms"] = ",".join(f"{k}={v:.1f}" for k, v in timer.ms.items())
     body = build_response(out, job.include, panel if "panel" in job.include else None)
     return body.model_dump_json().encode("utf-8"), "application/json", headers

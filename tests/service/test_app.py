@@ -124,6 +124,10 @@ def test_lidar_plan_json(client: TestClient, lidar_files) -> None:
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["status"] == "ok" and body["input"] == "lidar"
+    # The header carries the body's stage timings (what the metrics middleware reads).
+    header = dict(item.split("=") for item in r.headers["x-timings-ms"].split(","))
+    assert set(header) == set(body["timings_ms"]) and {"decode", "bev", "total"} <= set(header)
+    assert float(header["total"]) == pytest.approx(body["timings_ms"]["total"], abs=0.06)
     info = body["occupancy"]["info"]
     assert (info["width"], info["height"], info["resolution"]) == (G.cols, G.rows, G.resolution)
     assert info["origin"]["position"] == {"x": G.x_min, "y": G.y_min, "z": 0.0}
