@@ -8,6 +8,7 @@ from pathlib import Path
 
 from perception.bev import BevConfig
 from perception.dataset import build_dataset, grid_for_resolution
+from perception.parallel import add_backend_arguments, backend_for
 from perception.sequences import parse_sequences
 
 __all__ = ["register"]
@@ -33,12 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="sequences to convert: a range, a list or both, e.g. 00-09, 10, 00,02 (default 00-10)",
     )  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="output folder for XX/NNNNNN.npz pairs")
-    p.add_argument(
-        "--jobs",
-        type=int,
-        default=1,
-        help="worker processes working on frames in parallel (default 1)",
-    )
+    add_backend_arguments(p, "chunks of frames (of one sequence each)")
     p.add_argument(
         "--grid-res", type=float, default=0.2,
         help="BEV cell size in metres over the 51.2 x 51.2 m area (default 0.2: 256 x 256)",
@@ -113,6 +109,7 @@ def run_stereo(args: argparse.Namespace) -> int:
 
 def run(args: argparse.Namespace) -> int:
     sequences = parse_sequences(args.sequences)
+    backend = backend_for(args.jobs, args.ray)
     grid = grid_for_resolution(args.grid_res)
     bev = BevConfig(z_max=args.z_max, min_points=args.min_points)
     summary = build_dataset(
@@ -121,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         grid=grid,
         bev=bev,
-        jobs=args.jobs,
+        backend=backend,
         preview=not args.no_preview,
         progress=not args.quiet,
     )

@@ -12,6 +12,8 @@ One pair per voxel frame, ``OUT/XX/NNNNNN.npz``:
 Beside it ``NNNNNN.png`` previews input | input with mask | target (| target_world).
 Existing pairs are skipped (their statistics still enter the summary), frames with a missing
 file are skipped with a warning, a corrupt file stops the run with an error naming it.
+With ``jobs`` / ``backend`` (``--jobs``, ``--ray``: ``perception.parallel``) the frames are
+shared out in chunks of one sequence each; the pairs and the summary do not depend on it.
 """
 
 from __future__ import annotations
@@ -19,8 +21,7 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import NotRequired, TypedDict
@@ -40,6 +41,7 @@ from perception.io import (
     read_voxel_labels,
 )
 from perception.labels import NUM_TRAIN, TRAIN_NAMES, raw_to_train
+from perception.parallel import Backend, Shard, run_shards
 from perception.render import read_bev_png, render_bev, write_png
 
 __all__ = [
@@ -345,6 +347,32 @@ def _tasks(
             yield FrameTask(seq.path, seq.name, f, calib, size, grid, bev, out, preview)
 
 
+def _process_chunk(
+    tasks: tuple[FrameTask, ...], progress: Callable[[int], None]
+) -> list[FrameResult]:
+    """One shard of ``build_dataset``: its frames in order, ``progress(1)`` after each."""
+    results = []
+    for t in tasks:
+        results.append(process_frame(t))
+        progress(1)
+    return results
+
+
+def _chunks(tasks: list[FrameTask], parallelism: int) -> list[tuple[FrameTask, ...]]:
+    """Frames in chunks of one sequence each, ~4 chunks per worker (whole sequences when
+    they are smaller): enough to balance the load, few enough to keep per-task overhead low."""
+    size = max(1, -(-len(tasks) // (4 * parallelism)))
+    out: list[tuple[FrameTask, ...]] = []
+    i = 0
+    while i < len(tasks):
+        j = i + 1
+        while j < len(tasks) and j - i < size and tasks[j].seq == tasks[i].seq:
+            j += 1
+        out.append(tuple(tasks[i:j]))
+        i = j
+    return out
+
+
 def build_dataset(
     root: str | Path,
     sequences: list[str],
@@ -354,34 +382,33 @@ def build_dataset(
     jobs: int = 1,
     preview: bool = True,
     progress: bool = True,
+    backend: Backend | None = None,
 ) -> DatasetSummary:
     """Write every voxel frame's pair of ``sequences`` under ``out``; returns the summary
-    (also written as ``out/summary.json``). Sequence folders and calib.txt must exist."""
+    (also written as ``out/summary.json``). Sequence folders and calib.txt must exist.
+    ``backend`` (default: ``jobs`` processes) runs chunks of frames (``perception.parallel``)."""
     root, out = Path(root), Path(out)
     if not root.is_dir():
         raise FileNotFoundError(f"--root {root}: no such folder")
-    if jobs < 1:
-        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    if backend is None:
+        if jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {jobs}")
+        backend = Backend("serial" if jobs == 1 else "processes", jobs)
     tasks = list(_tasks(root, sequences, out, grid, bev, preview))
-    results: list[FrameResult] = []
+    parallelism = 1 if backend.kind == "serial" else backend.parallelism
+    shards = [Shard(_process_chunk, (chunk,)) for chunk in _chunks(tasks, parallelism)]
     bar = tqdm(total=len(tasks), desc="pairs", unit="frame", disable=not progress)
-
-    def collect(r: FrameResult) -> None:
-        if r.status == "missing":
-            tqdm.write(f"warning: skipping {r.seq}/{r.frame:06d}: {r.missing}", file=sys.stderr)
-        results.append(r)
-        bar.update(1)
-
     try:
-        if jobs == 1 or len(tasks) <= 1:
-            for t in tasks:
-                collect(process_frame(t))
-        else:
-            with ProcessPoolExecutor(max_workers=jobs) as pool:
-                for r in pool.map(process_frame, tasks, chunksize=4):
-                    collect(r)
+        # the platform's start method, as before (fork on Linux: no re-import, no main guard)
+        chunks: list[list[FrameResult]] = run_shards(
+            shards, backend, progress=bar.update, start_method=None
+        )
     finally:
         bar.close()
+    results = [r for chunk in chunks for r in chunk]
+    for r in results:
+        if r.status == "missing":
+            tqdm.write(f"warning: skipping {r.seq}/{r.frame:06d}: {r.missing}", file=sys.stderr)
     results.sort(key=lambda r: (r.seq, r.frame))
     summary = DatasetSummary(list(sequences), grid, bev, results)
     out.mkdir(parents=True, exist_ok=True)

@@ -6,6 +6,8 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+from perception.parallel import add_backend_arguments
+
 __all__ = ["register", "run_synth"]
 
 # The writer's defaults, spelled out here because ``perception.synth.writer`` pulls open3d and
@@ -27,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Generate procedural urban worlds, drive a simulated HDL-64E lidar and KITTI-like "
             "stereo rig through them and write DIR/sequences/XX in the SemanticKITTI layout "
             "(scans, labels, voxels, images, calib, poses, times) plus the world-truth BEV. "
-            "Resumable: finished frames are skipped. Deterministic for --seed."
+            "Resumable: finished frames are skipped. Deterministic for --seed; the files do not "
+            "depend on --jobs or --ray."
         ),
     )
     p.add_argument(
@@ -60,23 +63,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--azimuth-steps", type=int, default=DEFAULT_AZIMUTH_STEPS,
         help=f"lidar firings per laser per turn (default {DEFAULT_AZIMUTH_STEPS}; the HDL-64E has ~2048)",
     )  # fmt: skip
-    p.add_argument(
-        "--jobs",
-        type=int,
-        default=1,
-        help="sequences generated in parallel, one process each (default 1)",
+    add_backend_arguments(
+        p, "sequences (frame ranges of them when there are fewer sequences than workers)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_synth)
 
 
 def run_synth(args: argparse.Namespace) -> int:
+    from perception.parallel import backend_for
     from perception.sequences import parse_sequence_numbers
     from perception.synth.writer import SynthConfig, generate
 
     seqs = parse_sequence_numbers(args.sequences)
-    if args.jobs < 1:
-        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    backend = backend_for(args.jobs, args.ray)
     if args.azimuth_steps < 16:
         raise ValueError(f"--azimuth-steps must be >= 16, got {args.azimuth_steps}")
     if args.out.exists() and not args.out.is_dir():
@@ -88,7 +88,7 @@ def run_synth(args: argparse.Namespace) -> int:
         stereo=args.stereo,
         lidar=dataclasses.replace(SynthConfig().lidar, azimuth_steps=args.azimuth_steps),
     )
-    reports = generate(args.out, cfg, seqs, jobs=args.jobs, show_progress=not args.quiet)
+    reports = generate(args.out, cfg, seqs, show_progress=not args.quiet, backend=backend)
     for r in reports:
         print(
             f"sequence {r.sequence:02d} ({r.preset}): {r.frames} frames; written this run: "

@@ -20,20 +20,22 @@ before: a resumed run rewrites exactly what an uninterrupted one would have.
 Resumability: every file is written atomically; a frame's group of files (scan, voxels,
 stereo, world-truth BEV) is skipped when all of its files exist. Voxel ground truth needs the
 scans of its window: those are read back from disk when already written.
+
+Parallel runs (``generate``: ``--jobs`` processes or ``--ray`` tasks, ``perception.parallel``)
+shard by sequence, and split sequences into frame ranges when there are fewer sequences than
+workers: a range writes its own frames' files, and simulates (or reads back) without writing
+the scans outside it that its voxel frames' windows need. Every file is a function of
+(seed, sequence, frame) only, so the files do not depend on the sharding or the worker count.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
+import itertools
 import json
 import math
-import multiprocessing as mp
-import os
-import queue as queue_mod
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -56,6 +58,7 @@ from perception.io import (
     write_voxel_bits,
     write_voxel_labels,
 )
+from perception.parallel import Backend, Shard, run_shards
 from perception.render import render_bev, write_png
 from perception.synth.lidar import LidarConfig, MeshLike, MeshScene, ray_directions, simulate_scan
 from perception.synth.stereo import StereoConfig, disparity_to_png16, kitti_calib, render_stereo
@@ -80,6 +83,7 @@ __all__ = [
     "default_world",
     "generate_sequence",
     "generate",
+    "plan_shards",
     "frame_name",
     "sequence_world",
     "sequence_speed",
@@ -310,6 +314,18 @@ def read_manifest(seq_dir: str | Path) -> tuple[SynthConfig, dict[str, Any]]:
     return SynthConfig.from_json(manifest["config"]), manifest
 
 
+def _manifest(seq: int, cfg: SynthConfig) -> dict[str, Any]:
+    """What ``synth.json`` of sequence ``seq`` holds."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "sequence": seq,
+        "preset": preset_for_sequence(seq, cfg.preset),
+        "speed_mps": sequence_speed(cfg, seq),
+        "world_size_m": cfg.world_size_for(),
+        "config": cfg.to_json(),
+    }
+
+
 def _write_sequence_files(
     seq_dir: Path, seq: int, cfg: SynthConfig, make_world: MakeWorld
 ) -> tuple[Any, np.ndarray, Any, str]:
@@ -317,15 +333,7 @@ def _write_sequence_files(
     (n, 4, 4) velodyne-to-world, calib, preset)."""
     preset = preset_for_sequence(seq, cfg.preset)
     n = cfg.frames_per_sequence
-    manifest = {
-        "format_version": FORMAT_VERSION,
-        "sequence": seq,
-        "preset": preset,
-        "speed_mps": sequence_speed(cfg, seq),
-        "world_size_m": cfg.world_size_for(),
-        "config": cfg.to_json(),
-    }
-    _check_manifest(seq_dir / "synth.json", manifest)
+    _check_manifest(seq_dir / "synth.json", _manifest(seq, cfg))
     world, poses = sequence_world(cfg, seq, make_world)
     calib = kitti_calib(cfg.camera)
     write_calib(seq_dir / "calib.txt", calib)
@@ -359,22 +367,25 @@ class _VoxelPlan:
 
 
 class _SequenceWriter:
-    """The per-frame outputs of one sequence (scan, stereo, BEV truth, voxel truth), each
-    skipped when already on disk; the ray-casting scene is built only if something needs it."""
+    """The per-frame outputs of the frames ``owned`` of one sequence (scan, stereo, BEV truth,
+    voxel truth), each skipped when already on disk; the ray-casting scene is built only if
+    something needs it. Scans outside ``owned`` that a pending voxel window needs are read back
+    or simulated, never written (their own range writes them)."""
 
     def __init__(
         self, paths: _Paths, seq: int, cfg: SynthConfig, world: Any, poses: np.ndarray,
-        calib: Any, nthreads: int,
+        calib: Any, nthreads: int, owned: range | None = None,
     ) -> None:
         self.paths, self.seq, self.cfg = paths, seq, cfg
         self.world, self.poses, self.calib, self.nthreads = world, poses, calib, nthreads
         vcfg = cfg.voxel
         n = cfg.frames_per_sequence
+        self.owned = range(n) if owned is None else owned
         voxel_frames = range(0, n, vcfg.every)
         self.stereo_frames = (
             set(range(n) if cfg.stereo_every_frame else voxel_frames) if cfg.stereo else set()
         )
-        pending = [v for v in voxel_frames if not _done(paths.voxels(v))]
+        pending = [v for v in voxel_frames if v in self.owned and not _done(paths.voxels(v))]
         self.plan = _VoxelPlan.of(pending, poses[:, :3, 3], vcfg)
         self._scene: MeshScene | None = None
         self._directions: np.ndarray | None = None
@@ -386,6 +397,12 @@ class _SequenceWriter:
         if self._scene is None:
             self._scene = MeshScene(self.world.mesh, nthreads=self.nthreads)
         return self._scene
+
+    def frames(self) -> list[int]:
+        """The frames to visit, in order: the owned ones and those pending windows need."""
+        if len(self.owned) == self.cfg.frames_per_sequence:
+            return list(self.owned)
+        return sorted(set(self.owned) | set(self.plan.needed_by))
 
     def scan(self, f: int) -> None:
         """Write scan ``f`` (or read it back when a pending voxel frame needs it)."""
@@ -403,9 +420,10 @@ class _SequenceWriter:
             scan = simulate_scan(self.scene(), self.poses[f], self.cfg.lidar, rng,
                                  self._directions)
             points, labels = scan.points, scan.labels
-            write_scan(scan_paths[0], points)
-            write_labels(scan_paths[1], labels)
-            self.counts["scan"] += 1
+            if f in self.owned:
+                write_scan(scan_paths[0], points)
+                write_labels(scan_paths[1], labels)
+                self.counts["scan"] += 1
         if needed:
             self.cache[f] = to_world_scan(points, labels, self.poses[f], self.cfg.voxel)
             if f in self.plan.windows:
@@ -459,27 +477,33 @@ def generate_sequence(
     make_world: MakeWorld = default_world,
     progress: Callable[[int], None] | None = None,
     nthreads: int = 0,
+    frames: range | None = None,
 ) -> SequenceReport:
     """Write (or complete) sequence ``seq`` under ``out/sequences/XX``. ``progress(n)`` is
-    called as frames finish; ``nthreads`` bounds the ray caster's threads (0 = all)."""
+    called as frames finish; ``nthreads`` bounds the ray caster's threads (0 = all);
+    ``frames`` (a step-1 range, default all) limits the frames whose files this call writes."""
     t0 = time.perf_counter()
+    n = cfg.frames_per_sequence
+    owned = range(n) if frames is None else frames
+    if owned.step != 1 or not 0 <= owned.start <= owned.stop <= n:
+        raise ValueError(f"frames must be a step-1 range within 0..{n}, got {owned}")
     seq_dir = Path(out) / "sequences" / f"{seq:02d}"
     seq_dir.mkdir(parents=True, exist_ok=True)
     world, poses, calib, preset = _write_sequence_files(seq_dir, seq, cfg, make_world)
-    writer = _SequenceWriter(_Paths(seq_dir), seq, cfg, world, poses, calib, nthreads)
-    n = cfg.frames_per_sequence
-    for f in range(n):
+    writer = _SequenceWriter(_Paths(seq_dir), seq, cfg, world, poses, calib, nthreads, owned)
+    for f in writer.frames():
         writer.scan(f)
-        writer.stereo(f)
-        writer.bev(f)
+        if f in owned:
+            writer.stereo(f)
+            writer.bev(f)
         writer.voxels_ready_at(f)
-        if progress is not None:
+        if progress is not None and f in owned:
             progress(1)
     c = writer.counts
     return SequenceReport(
         sequence=seq,
         preset=preset,
-        frames=n,
+        frames=len(owned),
         scans_written=c["scan"],
         voxel_frames_written=c["vox"],
         stereo_written=c["stereo"],
@@ -488,10 +512,75 @@ def generate_sequence(
     )
 
 
-def _worker(
-    out: str, seq: int, cfg: SynthConfig, make_world: MakeWorld, q: Any, nthreads: int
+def plan_shards(cfg: SynthConfig, seqs: list[int], parallelism: int) -> list[tuple[int, range]]:
+    """(sequence, frame range) shards: one per sequence, or with fewer sequences than
+    ``parallelism`` each split into that many ranges (``ceil(parallelism / len(seqs))``, at
+    most one per voxel frame), cut at voxel frames so that the ranges hold as many voxel
+    frames each as can be. Which shards there are never changes the files written."""
+    n, every = cfg.frames_per_sequence, cfg.voxel.every
+    if not seqs:
+        return []
+    per = 1 if len(seqs) >= parallelism else -(-parallelism // len(seqs))
+    voxel_frames = -(-n // every)
+    per = max(1, min(per, voxel_frames))
+    bounds = [every * (voxel_frames * k // per) for k in range(per)] + [n]
+    return [(s, range(a, b)) for s in seqs for a, b in itertools.pairwise(bounds)]
+
+
+def _shard(
+    out: str, seq: int, frames: range, cfg: SynthConfig, make_world: MakeWorld, nthreads: int,
+    progress: Callable[[int], None],
 ) -> SequenceReport:
-    return generate_sequence(out, seq, cfg, make_world, progress=q.put, nthreads=nthreads)
+    """One shard of ``generate``: the frames ``frames`` of sequence ``seq`` (a finished shard
+    returns at once, without building its world)."""
+    t0 = time.perf_counter()
+    if _shard_done(Path(out) / "sequences" / f"{seq:02d}", seq, frames, cfg):
+        progress(len(frames))
+        preset = preset_for_sequence(seq, cfg.preset)
+        return SequenceReport(seq, preset, len(frames), 0, 0, 0, 0, time.perf_counter() - t0)
+    whole = len(frames) == cfg.frames_per_sequence
+    return generate_sequence(
+        out, seq, cfg, make_world, progress=progress, nthreads=nthreads,
+        frames=None if whole else frames,
+    )  # fmt: skip
+
+
+def _shard_done(seq_dir: Path, seq: int, frames: range, cfg: SynthConfig) -> bool:
+    """Whether every file of the shard is on disk, written with these settings."""
+    if not _done(seq_dir / name for name in ("synth.json", "calib.txt", "poses.txt", "times.txt")):
+        return False
+    try:
+        if json.loads((seq_dir / "synth.json").read_text(encoding="utf-8")) != _manifest(seq, cfg):
+            return False  # generate_sequence raises the error naming the difference
+    except (OSError, json.JSONDecodeError):
+        return False
+    paths = _Paths(seq_dir)
+    every = cfg.voxel.every
+    for f in frames:
+        groups = [paths.scan(f)]
+        if f % every == 0:
+            groups += [paths.voxels(f), paths.bev(f)]
+        if cfg.stereo and (cfg.stereo_every_frame or f % every == 0):
+            groups.append(paths.stereo(f))
+        if not all(_done(g) for g in groups):
+            return False
+    return True
+
+
+def _merge(reports: list[SequenceReport]) -> SequenceReport:
+    """The report of a sequence from its shards' (counts and seconds summed)."""
+    first = reports[0]
+    if len(reports) == 1:
+        return first
+    return dataclasses.replace(
+        first,
+        frames=sum(r.frames for r in reports),
+        scans_written=sum(r.scans_written for r in reports),
+        voxel_frames_written=sum(r.voxel_frames_written for r in reports),
+        stereo_written=sum(r.stereo_written for r in reports),
+        bev_written=sum(r.bev_written for r in reports),
+        seconds=sum(r.seconds for r in reports),
+    )
 
 
 def generate(
@@ -501,45 +590,32 @@ def generate(
     jobs: int = 1,
     make_world: MakeWorld = default_world,
     show_progress: bool = True,
+    backend: Backend | None = None,
 ) -> list[SequenceReport]:
-    """Generate ``sequences`` under ``out`` with ``jobs`` processes (one sequence each at a
-    time), one tqdm bar over all frames. Returns the reports in sequence order."""
+    """Generate ``sequences`` under ``out`` on ``backend`` (default: ``jobs`` processes, one
+    shard each at a time; ``perception.parallel``), one tqdm bar over all frames. Shards: see
+    ``plan_shards``. Returns one report per sequence (its shards' summed), in sequence order.
+    ``make_world`` must be a module-level function when the backend is not serial."""
     from tqdm import tqdm
 
     seqs = list(sequences)
-    if jobs < 1:
-        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    if backend is None:
+        if jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {jobs}")
+        backend = Backend("serial" if jobs == 1 else "processes", jobs)
+    plan = plan_shards(cfg, seqs, 1 if backend.kind == "serial" else backend.parallelism)
+    nthreads = backend.threads_per_worker() if len(plan) > 1 else 0
+    shards = [Shard(_shard, (str(out), s, r, cfg, make_world, nthreads)) for s, r in plan]
     total = len(seqs) * cfg.frames_per_sequence
     bar = tqdm(total=total, unit="frame", desc="synth", disable=not show_progress)
     try:
-        if jobs == 1 or len(seqs) == 1:
-            reports = [
-                generate_sequence(out, s, cfg, make_world, progress=bar.update) for s in seqs
-            ]
-        else:
-            reports = _generate_parallel(str(out), cfg, seqs, jobs, make_world, bar)
+        parts: list[SequenceReport] = run_shards(shards, backend, progress=bar.update)
     finally:
         bar.close()
-    return sorted(reports, key=lambda r: r.sequence)
-
-
-def _generate_parallel(
-    out: str, cfg: SynthConfig, seqs: list[int], jobs: int, make_world: MakeWorld, bar: Any
-) -> list[SequenceReport]:
-    ctx = mp.get_context("spawn")  # open3d and numba threads do not survive fork reliably
-    nthreads = max(1, (os.cpu_count() or 1) // jobs)
-    with (
-        ctx.Manager() as manager,
-        ProcessPoolExecutor(max_workers=min(jobs, len(seqs)), mp_context=ctx) as pool,
-    ):
-        q = manager.Queue()
-        futures = [pool.submit(_worker, out, s, cfg, make_world, q, nthreads) for s in seqs]
-        while not all(fu.done() for fu in futures):
-            with contextlib.suppress(queue_mod.Empty):
-                bar.update(q.get(timeout=0.2))
-        while not q.empty():
-            bar.update(q.get())
-        return [fu.result() for fu in futures]
+    by_seq: dict[int, list[SequenceReport]] = {}
+    for r in parts:
+        by_seq.setdefault(r.sequence, []).append(r)
+    return [_merge(by_seq[s]) for s in sorted(by_seq)]
 
 
 def config_with(cfg: SynthConfig, **changes: Any) -> SynthConfig:

@@ -4,7 +4,11 @@ resumability and the ``imagine synth`` command (toy world, few frames, small sen
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib.util
 import json
+import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -23,6 +27,7 @@ from perception.io import (
     read_voxel_labels,
     velo_poses,
 )
+from perception.parallel import Backend
 from perception.render import read_bev_png
 from perception.sequences import parse_sequence_numbers as parse_sequences
 from perception.synth.lidar import LidarConfig, MeshScene, simulate_scan
@@ -32,6 +37,7 @@ from perception.synth.writer import (
     SynthConfig,
     generate,
     generate_sequence,
+    plan_shards,
     preset_for_sequence,
     read_manifest,
     sequence_rng,
@@ -192,6 +198,125 @@ def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
     generate(tmp_path / "p", cfg, [1, 2], jobs=2, make_world=toy_world, show_progress=False)
     assert all_files(tmp_path / "s") == all_files(tmp_path / "p")
     assert not (tmp_path / "p" / "sequences" / "01" / "image_2").exists()
+
+
+def file_hashes(root: Path) -> dict[str, str]:
+    return {k: hashlib.sha256(v).hexdigest() for k, v in all_files(root).items()}
+
+
+def no_world(preset: str, seed: int, size_m: float) -> ToyWorld:
+    raise AssertionError("a finished shard must not build its world")
+
+
+def test_plan_shards() -> None:
+    cfg = dataclasses.replace(CFG, frames_per_sequence=23)  # voxel frames 0, 5, 10, 15, 20
+    whole = range(23)
+    assert plan_shards(cfg, [1, 2], 1) == plan_shards(cfg, [1, 2], 2) == [(1, whole), (2, whole)]
+    assert plan_shards(cfg, [1], 2) == [(1, range(0, 10)), (1, range(10, 23))]
+    assert plan_shards(cfg, [1, 2], 3) == [
+        (1, range(0, 10)), (1, range(10, 23)), (2, range(0, 10)), (2, range(10, 23))
+    ]  # fmt: skip
+    five = [(1, range(a, b)) for a, b in ((0, 5), (5, 10), (10, 15), (15, 20), (20, 23))]
+    assert plan_shards(cfg, [1], 9) == five  # at most one range per voxel frame
+    assert plan_shards(dataclasses.replace(CFG, frames_per_sequence=3), [1], 4) == [(1, range(3))]
+    assert plan_shards(cfg, [], 2) == []
+
+
+def test_frame_ranges_write_the_whole_sequence(tmp_path: Path, written: Path) -> None:
+    """Frame ranges of one sequence, written one after the other in any order (a range
+    simulates the scans outside it that its voxel windows need, or reads them back), make the
+    files of one whole run."""
+    out = tmp_path / "f"
+    d = out / "sequences" / "04"
+    late = generate_sequence(out, 4, CFG, make_world=toy_world, frames=range(5, 11))
+    assert (late.frames, late.scans_written, late.voxel_frames_written, late.bev_written) == (
+        6, 6, 2, 2
+    )  # fmt: skip
+    assert not (d / "velodyne" / "000004.bin").exists()  # needed by frame 5, not written
+    early = generate_sequence(out, 4, CFG, make_world=toy_world, frames=range(0, 5))
+    assert (early.scans_written, early.voxel_frames_written, early.stereo_written) == (5, 1, 1)
+    assert file_hashes(out) == file_hashes(written)
+    for bad in (range(0, 12), range(0, 11, 2)):
+        with pytest.raises(ValueError, match="frames must be"):
+            generate_sequence(out, 4, CFG, make_world=toy_world, frames=bad)
+
+
+def test_one_sequence_on_two_processes_matches_serial(tmp_path: Path, written: Path) -> None:
+    reports = generate(tmp_path / "p", CFG, [4], jobs=2, make_world=toy_world, show_progress=False)
+    assert file_hashes(tmp_path / "p") == file_hashes(written)
+    assert [(r.sequence, r.frames, r.scans_written, r.voxel_frames_written) for r in reports] == [
+        (4, 11, 11, 3)
+    ]
+
+
+def test_a_finished_shard_is_skipped(tmp_path: Path, written: Path) -> None:
+    from perception.synth.writer import _shard
+
+    out = tmp_path / "done"
+    shutil.copytree(written, out)
+    (r,) = generate(out, CFG, [4], make_world=no_world, show_progress=False)
+    assert (r.frames, r.scans_written, r.voxel_frames_written, r.stereo_written) == (11, 0, 0, 0)
+    (out / "sequences" / "04" / "velodyne" / "000007.bin").unlink()
+    seen: list[int] = []
+    early = _shard(str(out), 4, range(0, 5), CFG, no_world, 1, seen.append)  # still complete
+    assert (early.frames, early.scans_written, sum(seen)) == (5, 0, 5)
+    with pytest.raises(AssertionError, match="must not build its world"):
+        _shard(str(out), 4, range(5, 11), CFG, no_world, 1, seen.append)
+    (r,) = generate(out, CFG, [4], make_world=toy_world, show_progress=False)
+    assert r.scans_written == 1 and file_hashes(out) == file_hashes(written)
+    # other settings are still refused (the fast path does not hide the manifest check)
+    with pytest.raises(ValueError, match="synth.json"):
+        generate(out, dataclasses.replace(CFG, seed=9), [4], make_world=toy_world,
+                 show_progress=False)  # fmt: skip
+
+
+needs_ray = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None, reason="ray is not installed (the [ray] extra)"
+)
+
+
+@needs_ray
+def test_ray_two_workers_match_serial(tmp_path: Path) -> None:
+    """``--ray`` with 2 workers (a local Ray started and stopped for the run): the same files,
+    byte for byte, as the serial run; a second run finds every shard finished."""
+    cfg = dataclasses.replace(CFG, frames_per_sequence=6)
+    generate(tmp_path / "s", cfg, [1, 2], make_world=toy_world, show_progress=False)
+    ray2 = Backend("ray", 2)
+    reports = generate(tmp_path / "r", cfg, [1, 2], make_world=toy_world, show_progress=False,
+                       backend=ray2)  # fmt: skip
+    assert file_hashes(tmp_path / "r") == file_hashes(tmp_path / "s")
+    assert [(r.sequence, r.scans_written, r.voxel_frames_written) for r in reports] == [
+        (1, 6, 2), (2, 6, 2)
+    ]  # fmt: skip
+    import ray
+
+    assert not ray.is_initialized()  # the run's own Ray is stopped after it
+
+
+@pytest.fixture
+def local_ray() -> Iterator[None]:
+    import ray
+
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="warning",
+             object_store_memory=100 * 2**20)  # fmt: skip
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
+@needs_ray
+def test_ray_frame_ranges_do_not_depend_on_workers(
+    tmp_path: Path, written: Path, local_ray: None
+) -> None:
+    """One sequence on Ray: 2 workers split it into frame ranges, 1 worker does not; both
+    write the serial run's files."""
+    for workers in (2, 1):
+        out = tmp_path / f"w{workers}"
+        (r,) = generate(out, CFG, [4], make_world=toy_world, show_progress=False,
+                        backend=Backend("ray", workers))  # fmt: skip
+        assert file_hashes(out) == file_hashes(written)
+        assert (r.frames, r.scans_written, r.voxel_frames_written) == (11, 11, 3)
 
 
 def test_sequence_parsing_and_presets() -> None:
