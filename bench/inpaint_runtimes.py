@@ -2,13 +2,13 @@
 int8 (static QDQ quantisation, per-channel weights, calibrated on validation inputs).
 
 Inputs: encoded working-resolution maps (1, C, 128, 128) of BEV pairs from a pair directory
-(``imagine dataset`` output; default the validation sequence 13 of /work/data/pairs2), the
+(``imagine dataset`` output, ``--pairs DIR``: validation sequence 13 calibrates, 14 is compared), the
 shipped weights. Prints p50 / p95 ms per forward pass (network only: no pooling, fusion or
 calibration) and, for each runtime, the share of hole cells (the cells the network fills)
 whose argmax class equals torch fp32's, and the mean |obstacle probability| difference there.
 Runs are interleaved, so load from other processes hits every runtime alike.
 
-    .venv/bin/python bench/inpaint_runtimes.py [--pairs DIR] [--calib 16] [--eval 32]
+    .venv/bin/python bench/inpaint_runtimes.py --pairs DIR [--calib 16] [--eval 32]
         [--repeats 20] [--threads 2]
 """
 
@@ -48,7 +48,7 @@ def _encoded(files: list[Path], inp) -> list[tuple[np.ndarray, np.ndarray]]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--pairs", type=Path, default=Path("/work/data/pairs2"))
+    ap.add_argument("--pairs", type=Path, required=True, help="pair folder DIR/XX/*.npz")
     ap.add_argument("--calib-seq", default="13", help="sequence whose pairs calibrate int8")
     ap.add_argument("--eval-seq", default="14", help="sequence whose pairs are compared")
     ap.add_argument("--calib", type=int, default=16, help="calibration pairs")

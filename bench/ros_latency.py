@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -122,46 +121,27 @@ def ros_latencies(frames: int, warmup: int) -> list[float]:
 
 
 def http_latencies(frames: int, warmup: int) -> list[float]:
-    import socket
-
     import httpx
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    url = f"http://127.0.0.1:{port}"
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "1",
-           "--torch-threads", "1", "--no-segmenter", "--log-level", "warning", "--no-access-log"]
-    server = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True)
+    from bench._serve import running_service
+
+    args = ["--workers", "1", "--torch-threads", "1", "--no-segmenter", "--log-level",
+            "warning", "--no-access-log"]
     files = {"scan": ("scan.bin", (SAMPLES / "scan.bin").read_bytes(), "application/octet-stream"),
              "labels": ("scan.label", (SAMPLES / "scan.label").read_bytes(),
                         "application/octet-stream")}
     data = {"goal": f"{GOAL[0]},{GOAL[1]}"}
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit("server did not become ready")
-            time.sleep(0.2)
-        lat = []
-        with httpx.Client(base_url=url, timeout=120) as http:
-            for i in range(warmup + frames):
-                t0 = time.perf_counter()
-                r = http.post("/plan", files=files, data=data)
-                dt = time.perf_counter() - t0
-                if r.status_code != 200:
-                    raise SystemExit(f"POST /plan failed: {r.status_code} {r.text[:200]}")
-                if i >= warmup:
-                    lat.append(dt)
-        return lat
-    finally:
-        os.killpg(server.pid, signal.SIGTERM)
-        server.wait(timeout=30)
+    lat = []
+    with running_service(args) as url, httpx.Client(base_url=url, timeout=120) as http:
+        for i in range(warmup + frames):
+            t0 = time.perf_counter()
+            r = http.post("/plan", files=files, data=data)
+            dt = time.perf_counter() - t0
+            if r.status_code != 200:
+                raise SystemExit(f"POST /plan failed: {r.status_code} {r.text[:200]}")
+            if i >= warmup:
+                lat.append(dt)
+    return lat
 
 
 def main() -> int:

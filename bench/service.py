@@ -19,9 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -34,11 +32,7 @@ sys.path.insert(0, str(ROOT))
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from bench._serve import running_service  # noqa: E402
 
 
 def _random_weights(path: Path) -> None:
@@ -138,59 +132,42 @@ def main(argv: list[str] | None = None) -> int:
         else:
             weights = tmp / "random.pt"
             _random_weights(weights)
-    port = _free_port()
-    url = f"http://127.0.0.1:{port}"
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port),
-           "--workers", str(args.workers), "--queue", str(4 * args.clients),
-           "--log-level", "warning"]  # fmt: skip
+    args_ = ["--workers", str(args.workers), "--queue", str(4 * args.clients),
+             "--log-level", "warning"]  # fmt: skip
     if weights is not None:
-        cmd += ["--weights", str(weights)]
-    cmd += ["--torch-threads", str(args.torch_threads)]
-    server = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True)
+        args_ += ["--weights", str(weights)]
+    args_ += ["--torch-threads", str(args.torch_threads)]
+    cmd = ["serve", *args_]
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit("server did not become ready")
-            time.sleep(0.2)
-        model = httpx.get(url + "/version").json()["models"]["inpainter"]
-        print(f"server: {' '.join(cmd[2:])}")
-        print(f"unknown={args.unknown}; inpainter: {model.get('name')} ({weights}); "
-              f"cpus: {os.cpu_count()}; clients: {args.clients}\n")  # fmt: skip
-        data = {"goal": args.goal, "unknown": args.unknown}
-        print("| input | mode | requests | p50 ms | p95 ms | req/s | server stages (median ms) |")
-        print("|---|---|---:|---:|---:|---:|---|")
-        for name, files in _inputs(ROOT / "service" / "samples").items():
-            n = args.stereo_requests if name.startswith("stereo") else args.requests
-            with httpx.Client(base_url=url, timeout=120) as http:
-                for _ in range(2):  # warm caches and connections
-                    _post(http, files, data)
-                stages: dict[str, list[float]] = {}
-                lat = []
-                t0 = time.perf_counter()
-                for _ in range(n):
-                    dt, timings = _post(http, files, data)
-                    lat.append(dt)
-                    for k, v in timings.items():
-                        stages.setdefault(k, []).append(v)
-                wall = time.perf_counter() - t0
-            st = ", ".join(f"{k} {statistics.median(v):.0f}" for k, v in stages.items())
-            print(f"| {name} | sequential | {n} | {_pct(lat, 50):.0f} | {_pct(lat, 95):.0f} "
-                  f"| {n / wall:.1f} | {st} |")  # fmt: skip
-            lat, wall = _run(url, files, data, n, args.clients)
-            print(f"| {name} | {args.clients} clients | {n} | {_pct(lat, 50):.0f} | "
-                  f"{_pct(lat, 95):.0f} | {n / wall:.1f} | |")  # fmt: skip
+        with running_service(args_) as url:
+            model = httpx.get(url + "/version").json()["models"]["inpainter"]
+            print(f"server: {' '.join(cmd)}")
+            print(f"unknown={args.unknown}; inpainter: {model.get('name')} ({weights}); "
+                  f"cpus: {os.cpu_count()}; clients: {args.clients}\n")  # fmt: skip
+            data = {"goal": args.goal, "unknown": args.unknown}
+            print("| input | mode | requests | p50 ms | p95 ms | req/s | server stages (median ms) |")
+            print("|---|---|---:|---:|---:|---:|---|")
+            for name, files in _inputs(ROOT / "service" / "samples").items():
+                n = args.stereo_requests if name.startswith("stereo") else args.requests
+                with httpx.Client(base_url=url, timeout=120) as http:
+                    for _ in range(2):  # warm caches and connections
+                        _post(http, files, data)
+                    stages: dict[str, list[float]] = {}
+                    lat = []
+                    t0 = time.perf_counter()
+                    for _ in range(n):
+                        dt, timings = _post(http, files, data)
+                        lat.append(dt)
+                        for k, v in timings.items():
+                            stages.setdefault(k, []).append(v)
+                    wall = time.perf_counter() - t0
+                st = ", ".join(f"{k} {statistics.median(v):.0f}" for k, v in stages.items())
+                print(f"| {name} | sequential | {n} | {_pct(lat, 50):.0f} | {_pct(lat, 95):.0f} "
+                      f"| {n / wall:.1f} | {st} |")  # fmt: skip
+                lat, wall = _run(url, files, data, n, args.clients)
+                print(f"| {name} | {args.clients} clients | {n} | {_pct(lat, 50):.0f} | "
+                      f"{_pct(lat, 95):.0f} | {n / wall:.1f} | |")  # fmt: skip
     finally:
-        os.killpg(server.pid, signal.SIGINT)
-        try:
-            server.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
         for p in tmp.iterdir():
             p.unlink()
         tmp.rmdir()
