@@ -129,17 +129,17 @@ def write_onnx(path: str | Path, data: bytes) -> Path:
     return path
 
 
-def read_onnx_metadata(
-    path: str | Path,
-) -> tuple[InpaintConfig, dict[str, Any], str, tuple[int, int]]:
-    """An export's (config, meta, version, working shape (h, w)); ValueError naming the file
-    when it is not one of this project's exports."""
+def _open_session(path: Path, options: Any = None) -> Any:
     ort = _import_onnxruntime()
-    path = Path(path)
     try:
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own exception types
         raise ValueError(f"{path}: not a readable ONNX model ({exc})") from None
+
+
+def _session_metadata(
+    sess: Any, path: Path
+) -> tuple[InpaintConfig, dict[str, Any], str, tuple[int, int]]:
     props = sess.get_modelmeta().custom_metadata_map
     try:
         config = InpaintConfig.from_dict(json.loads(props["imagine.config"]))
@@ -151,6 +151,15 @@ def read_onnx_metadata(
             f"{path}: no inpainting metadata ({exc}); export with 'imagine export --format onnx'"
         ) from None
     return config, meta, version, (h, w)
+
+
+def read_onnx_metadata(
+    path: str | Path,
+) -> tuple[InpaintConfig, dict[str, Any], str, tuple[int, int]]:
+    """An export's (config, meta, version, working shape (h, w)); ValueError naming the file
+    when it is not one of this project's exports."""
+    path = Path(path)
+    return _session_metadata(_open_session(path), path)
 
 
 class OnnxNetwork:
@@ -194,10 +203,11 @@ class OnnxNetwork:
 
     @classmethod
     def from_file(cls, path: str | Path, threads: int | None = None) -> OnnxNetwork:
-        config, meta, version, shape = read_onnx_metadata(path)
-        net = cls(None, threads=threads, meta=meta, version=version)
-        net.config = config
-        net.add(shape, Path(path))
+        path = Path(path)
+        net = cls(None, threads=threads)
+        sess = _open_session(path, net._options())  # one session: metadata and inference
+        net.config, net.meta, net.version, shape = _session_metadata(sess, path)
+        net.sessions[shape] = sess
         return net
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
