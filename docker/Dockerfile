@@ -20,7 +20,8 @@
 #   IMAGINE_LOG_FORMAT=json     IMAGINE_LOG_LEVEL=info one JSON object per log line (set below)
 #   IMAGINE_ACCESS_LOG=true     IMAGINE_METRICS=true   access line per request; /metrics
 #
-# Kubernetes: docker/k8s.yaml (Deployment + Service, env from a ConfigMap).
+# Replicas: docker/compose.yaml (N replicas behind nginx, docker/nginx.conf) and docker/k8s/
+# (ConfigMap, Deployment, Service, HorizontalPodAutoscaler: `kubectl apply -k docker/k8s`).
 #
 # GPU image (PyPI's torch==2.13.0 is the CUDA build, its CUDA libraries come as wheels; run with
 # the NVIDIA container toolkit and tell the service to use it):

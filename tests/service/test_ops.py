@@ -386,13 +386,14 @@ def test_serve_names_the_variable_at_fault(monkeypatch, tmp_path, capsys) -> Non
 def test_deployment_files_name_only_real_settings() -> None:
     yaml = pytest.importorskip("yaml")
     root = Path(__file__).resolve().parents[2]
-    docs = list(yaml.safe_load_all((root / "docker" / "k8s.yaml").read_text()))
+    k8s = [root / "docker" / "k8s" / f"{n}.yaml" for n in ("configmap", "deployment", "service")]
+    docs = [yaml.safe_load(p.read_text()) for p in k8s]
     kinds = {d["kind"]: d for d in docs}
     assert set(kinds) == {"ConfigMap", "Deployment", "Service"}
     env = kinds["ConfigMap"]["data"]
     fields = set(ServiceSettings.model_fields)
     named = set(re.findall(r"IMAGINE_([A-Z_]+)", (root / "docker" / "Dockerfile").read_text()))
-    named |= set(re.findall(r"IMAGINE_([A-Z_]+)", (root / "docker" / "k8s.yaml").read_text()))
+    named |= {n for p in k8s for n in re.findall(r"IMAGINE_([A-Z_]+)", p.read_text())}
     assert {n.lower() for n in named} - {"weights_dir"} <= fields
     # The ConfigMap's values are valid settings, and match the probes and the 2-core request.
     s = ServiceSettings(**{k.removeprefix("IMAGINE_").lower(): v for k, v in env.items()})
