@@ -1,4 +1,5 @@
-"""Small building blocks of the DeepFill v1 style network: conv + ELU, no normalisation."""
+"""Small building blocks of the inpainting networks: conv + ELU without normalisation (DeepFill
+v1 style, ``model``), conv + batch norm + ReLU (the LaMa-style ``ffc`` and the ``unet``)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["ConvELU", "UpConv", "DilatedStack"]
+__all__ = ["ConvELU", "UpConv", "DilatedStack", "ConvBNReLU", "upsample2"]
 
 
 class ConvELU(nn.Module):
@@ -73,3 +74,25 @@ class DilatedStack(nn.Sequential):
 
     def __init__(self, channels: int, rates: Sequence[int]) -> None:
         super().__init__(*(ConvELU(channels, channels, 3, dilation=r) for r in rates))
+
+
+class ConvBNReLU(nn.Sequential):
+    """Convolution with "same" padding (no bias), ``BatchNorm2d``, ReLU.
+
+    Args:
+        cin, cout: channels in and out. kernel: odd kernel size. stride: 1 or 2.
+
+    Shape: (B, cin, H, W) -> (B, cout, H / stride, W / stride); H, W divisible by ``stride``.
+    """
+
+    def __init__(self, cin: int, cout: int, kernel: int = 3, stride: int = 1) -> None:
+        super().__init__(
+            nn.Conv2d(cin, cout, kernel, stride=stride, padding=(kernel - 1) // 2, bias=False),
+            nn.BatchNorm2d(cout),
+            nn.ReLU(inplace=True),
+        )
+
+
+def upsample2(x: torch.Tensor) -> torch.Tensor:
+    """Nearest x2 upsampling: (B, C, H, W) -> (B, C, 2H, 2W)."""
+    return F.interpolate(x, scale_factor=2.0, mode="nearest")

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from perception.cli_util import positive_int
+from perception.inpainting.config import ARCHS
 from perception.inpainting.resample import POOL_RULES
 from perception.sequences import parse_sequences
 
@@ -35,7 +36,8 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "train",
         help="train the inpainting network on BEV pairs (resumable)",
-        description="Train the DeepFill v1 style semantic inpainting network on DIR/XX/*.npz "
+        description="Train a semantic inpainting network (--arch: the DeepFill v1 style "
+        "two-stage net, a LaMa-style fast-Fourier-convolution net or a U-Net) on DIR/XX/*.npz "
         "pairs. Writes RUN_DIR/checkpoint.pt, RUN_DIR/inpaint.pt (best export) and log.csv. "
         "Data-parallel under torchrun (e.g. torchrun --standalone --nproc_per_node N "
         "$(which imagine) train ...: gloo on the CPU, NCCL with --device cuda; see "
@@ -85,7 +87,29 @@ def _register_train(subparsers: argparse._SubParsersAction) -> None:
         "--val-max", type=int, default=200, help="validation pairs at most (default 200)"
     )
     p.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (default 2e-4)")
+    p.add_argument(
+        "--arch", choices=ARCHS, default=None,
+        help="network: deepfill (default; DeepFill v1 style, coarse + contextual-attention "
+        "refinement), lama (fast Fourier convolution residual blocks: image-wide receptive "
+        "field, for large masks) or unet; with --init the file's architecture is used",
+    )
     p.add_argument("--width", type=positive_int, default=32, help="base width (default 32)")
+    p.add_argument(
+        "--blocks", type=positive_int, default=6,
+        help="lama: FFC residual blocks at the bottleneck (default 6)",
+    )
+    p.add_argument(
+        "--downsamples", type=positive_int, default=2,
+        help="lama: stride-2 steps to the bottleneck (default 2: 1/4 of the working grid)",
+    )
+    p.add_argument(
+        "--global-ratio", type=float, default=0.75,
+        help="lama: share of the bottleneck channels in the spectral branch (default 0.75)",
+    )
+    p.add_argument(
+        "--levels", type=positive_int, default=5,
+        help="unet: resolutions, the bottleneck at 1/2**(levels-1) of the grid (default 5)",
+    )
     p.add_argument(
         "--refine-width", type=positive_int, default=None,
         help="base width of the refinement network (default: --width)",
@@ -152,10 +176,21 @@ def _run_train(args: argparse.Namespace) -> int:
     from perception.inpainting.config import InpaintConfig
     from perception.inpainting.train import RunOptions, TrainConfig, train
 
+    if args.init and args.arch:
+        from perception.inpainting.checkpoint import load_export
+
+        init_arch = load_export(args.init)[1].arch
+        if init_arch != args.arch:
+            raise ValueError(
+                f"--arch {args.arch}: --init {args.init} is a {init_arch} network (the "
+                f"architecture comes from --init; drop --arch or pick other weights)"
+            )
     model = InpaintConfig(
-        width=args.width, refine_width=args.refine_width, attention=not args.no_attention,
-        attn_hole_threshold=args.attn_hole_threshold,
+        arch=args.arch or "deepfill", width=args.width, refine_width=args.refine_width,
+        attention=not args.no_attention, attn_hole_threshold=args.attn_hole_threshold,
         attn_source_max_hole=args.attn_source_max_hole, pool=args.pool, prior=args.prior,
+        downsamples=args.downsamples, blocks=args.blocks, global_ratio=args.global_ratio,
+        levels=args.levels,
     )  # fmt: skip
     val = _sequences(args.val_sequences, "--val-sequences")
     cfg = TrainConfig(

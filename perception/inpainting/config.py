@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, Literal
 
 from perception.inpainting.resample import POOL_RULES, PoolRule
 from perception.labels import NUM_TRAIN
 
-__all__ = ["InpaintConfig", "NUM_CLASSES", "IN_CHANNELS"]
+__all__ = ["InpaintConfig", "NUM_CLASSES", "IN_CHANNELS", "ARCHS", "Arch", "ARCH_NAMES"]
 
 NUM_CLASSES = NUM_TRAIN - 1
 """Predicted classes: train ids 1..19 (logit k is train id k + 1); 0 is never predicted."""
@@ -16,10 +16,30 @@ NUM_CLASSES = NUM_TRAIN - 1
 IN_CHANNELS = NUM_TRAIN + 2
 """Input channels: one-hot of the 20 train ids (channel 0 = unknown), inpaint mask, outside hull."""
 
+Arch = Literal["deepfill", "lama", "unet"]
+ARCHS: tuple[Arch, ...] = ("deepfill", "lama", "unet")
+"""Network architectures: the DeepFill v1 style two-stage net (``model``), the LaMa-style FFC
+generator (``ffc``), the U-Net (``unet``)."""
+
+ARCH_NAMES: dict[str, str] = {
+    "deepfill": "deepfill-v1-semantic",
+    "lama": "lama-ffc-semantic",
+    "unet": "unet-semantic",
+}
+"""The model name a run of each architecture writes into its weights' meta."""
+
 
 @dataclass(frozen=True)
 class InpaintConfig:
-    """Sizes of the DeepFill v1 style network.
+    """Architecture and sizes of the inpainting network.
+
+    ``arch`` picks the network (``ARCHS``; default ``"deepfill"``, the original network:
+    checkpoints written before the field existed do not store it and load as before). Shared by all:
+    ``width`` (base width), ``pool``, ``prior``. ``"lama"`` (``ffc.FFCGenerator``):
+    ``downsamples`` stride-2 steps to the bottleneck, ``blocks`` FFC residual blocks there,
+    ``global_ratio`` of the bottleneck channels in the spectral branch. ``"unet"``
+    (``unet.UNetGenerator``): ``levels`` resolutions. The remaining fields size the DeepFill
+    network and are ignored by the other two:
 
     ``width`` is the paper's base width (cnum = 32); ``refine_width`` sizes both refinement
     branches and their decoder (None: same as ``width``). The contextual attention matches
@@ -36,6 +56,7 @@ class InpaintConfig:
     addition; off = the paper's input).
     """
 
+    arch: Arch = "deepfill"
     width: int = 32
     refine_width: int | None = None
     dilations: tuple[int, ...] = (2, 4, 8, 16)
@@ -49,8 +70,24 @@ class InpaintConfig:
     attn_source_max_hole: float = 0.0
     pool: PoolRule = "majority"  # map -> working grid class pooling: majority | obstacle (resample)
     prior: bool = False  # also read the nearest-observed prior channels (``prior``)
+    downsamples: int = 2  # lama: stride-2 steps to the bottleneck (1/4 of the grid)
+    blocks: int = 6  # lama: FFC residual blocks
+    global_ratio: float = 0.75  # lama: share of bottleneck channels in the spectral branch
+    levels: int = 5  # unet: resolutions (the bottleneck is 1/2**(levels-1) of the grid)
 
     def __post_init__(self) -> None:
+        if self.arch not in ARCHS:
+            raise ValueError(f"InpaintConfig.arch must be one of {ARCHS}, got {self.arch!r}")
+        if not 1 <= self.downsamples <= 4:
+            raise ValueError(f"InpaintConfig.downsamples must be 1..4, got {self.downsamples}")
+        if self.blocks < 1:
+            raise ValueError(f"InpaintConfig.blocks must be >= 1, got {self.blocks}")
+        if not 0.0 < self.global_ratio < 1.0:
+            raise ValueError(
+                f"InpaintConfig.global_ratio must be in (0, 1), got {self.global_ratio}"
+            )
+        if not 2 <= self.levels <= 6:
+            raise ValueError(f"InpaintConfig.levels must be 2..6, got {self.levels}")
         if self.pool not in POOL_RULES:
             raise ValueError(f"InpaintConfig.pool must be one of {POOL_RULES}, got {self.pool!r}")
         if self.width < 2 or self.width % 2:
@@ -92,7 +129,11 @@ class InpaintConfig:
 
     @property
     def multiple(self) -> int:
-        """Grid sizes (rows and cols) must be divisible by this."""
+        """Grid sizes (rows and cols) must be divisible by this (8 at least, for all)."""
+        if self.arch == "lama":
+            return max(8, 2**self.downsamples)
+        if self.arch == "unet":
+            return max(8, 2 ** (self.levels - 1))
         return max(8, 4 * self.attn_rate)
 
     def to_dict(self) -> dict[str, Any]:

@@ -25,7 +25,7 @@ import torch
 
 from perception.inpainting.calibration import Calibration, load_sidecar
 from perception.inpainting.checkpoint import load_export
-from perception.inpainting.config import InpaintConfig
+from perception.inpainting.config import ARCH_NAMES, InpaintConfig
 from perception.inpainting.fusion import NearestFusion, fuse_nearest, fused_decision
 from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet, encode_input
 from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
@@ -109,7 +109,7 @@ class Inpainter:
             self.model = self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.config = config
         self.meta = dict(meta or {})
-        self.name = name or str(self.meta.get("name", "deepfill-v1-semantic"))
+        self.name = name or str(self.meta.get("name", ARCH_NAMES[config.arch]))
         self.version = version
         self.pool_factor = int(self.meta.get("pool_factor", 2))
         self.fusion: NearestFusion | None = NearestFusion.from_meta(self.meta)

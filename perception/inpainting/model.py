@@ -1,6 +1,13 @@
-"""The DeepFill v1 style network for categorical BEV maps.
+"""The inpainting network for categorical BEV maps: ``InpaintNet`` builds the architecture
+that ``InpaintConfig.arch`` names around one input encoding and one output contract.
 
-Input: train ids (B, H, W) and an inpaint mask (B, H, W), encoded as 22 channels: the one-hot of
+``arch="deepfill"`` (default): the DeepFill v1 style network below. ``"lama"``: the LaMa-style
+FFC generator (``ffc.FFCGenerator``); ``"unet"``: a U-Net (``unet.UNetGenerator``). Those two
+are single-stage: their "coarse" output is an auxiliary low-resolution head (deep
+supervision), their "refined" output the full-resolution logits; they read the same encoded
+input, so losses, training, ``Inpainter``, calibration and fusion treat all three alike.
+
+DeepFill v1 style network. Input: train ids (B, H, W) and an inpaint mask (B, H, W), encoded as 22 channels: the one-hot of
 the 20 train ids (channel 0 = unknown), the inpaint mask (unknown cells to fill) and "outside
 the hull" (unknown cells not to fill), plus with ``InpaintConfig.prior`` the 20 channels of the
 nearest-observed prior (``prior``). Output: logits over the 19 train ids 1..19 (logit k is
@@ -27,7 +34,9 @@ from torch.nn import functional as F
 from perception.inpainting.attention import ContextualAttention
 from perception.inpainting.blocks import ConvELU, DilatedStack, UpConv
 from perception.inpainting.config import NUM_CLASSES, InpaintConfig
+from perception.inpainting.ffc import FFCGenerator
 from perception.inpainting.prior import prior_channels
+from perception.inpainting.unet import UNetGenerator
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
 
 __all__ = [
@@ -190,7 +199,11 @@ class RefineNet(nn.Module):
 
 
 class InpaintNet(nn.Module):
-    """Coarse + refinement network over encoded categorical BEV maps.
+    """The inpainting network of ``config.arch`` over encoded categorical BEV maps.
+
+    ``"deepfill"``: coarse + refinement network (submodules ``coarse`` and ``refine``, the
+    state-dict layout of every earlier checkpoint); ``"lama"`` / ``"unet"``: one generator
+    (submodule ``generator``) whose auxiliary head is the "coarse" output.
 
     Shape: classes (B, H, W) int, mask (B, H, W) bool -> InpaintOutput of (B, 19, H, W) logits;
     H and W divisible by ``config.multiple`` (8 by default).
@@ -199,9 +212,18 @@ class InpaintNet(nn.Module):
     def __init__(self, config: InpaintConfig | None = None) -> None:
         super().__init__()
         self.config = config or InpaintConfig()
-        cin = self.config.in_channels
-        self.coarse = CoarseNet(cin, NUM_CLASSES, self.config.width, self.config.dilations)
-        self.refine = RefineNet(cin, NUM_CLASSES, self.config)
+        cfg = self.config
+        cin = cfg.in_channels
+        self.generator: nn.Module | None = None
+        if cfg.arch == "lama":
+            self.generator = FFCGenerator(
+                cin, NUM_CLASSES, cfg.width, cfg.downsamples, cfg.blocks, cfg.global_ratio
+            )
+        elif cfg.arch == "unet":
+            self.generator = UNetGenerator(cin, NUM_CLASSES, cfg.width, cfg.levels)
+        else:
+            self.coarse = CoarseNet(cin, NUM_CLASSES, cfg.width, cfg.dilations)
+            self.refine = RefineNet(cin, NUM_CLASSES, cfg)
 
     def attention_hole(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) encoded input -> (B, 1, H/4, W/4) bool hole for the attention."""
@@ -215,6 +237,9 @@ class InpaintNet(nn.Module):
         m = self.config.multiple
         if h % m or w % m:
             raise ValueError(f"grid {h}x{w}: rows and cols must be divisible by {m}")
+        if self.generator is not None:
+            aux, logits = self.generator(x)
+            return InpaintOutput(aux, logits)
         coarse = self.coarse(x)
         x2 = composite(x, torch.softmax(coarse, dim=1))
         refined = self.refine(x2, self.attention_hole(x))

@@ -14,12 +14,20 @@ applies). ``OnnxNetwork`` runs such graphs with the CPU execution provider, all 
 optimisations on, ``threads`` intra-op threads; built from a torch model it exports a graph for
 each new working shape on first use (a few seconds), built from a file it serves only the
 file's shape. Needs the ``onnx`` extra (``pip install onnxruntime``).
+
+Architectures (``InpaintConfig.arch``): ``deepfill`` and ``unet`` are exported by the
+TorchScript exporter at opset ``ONNX_OPSET``; ``lama``'s FFTs (``torch.fft.rfft2`` /
+``irfft2``) have no TorchScript symbolic (``aten::fft_rfft2`` is unsupported), so it goes
+through the dynamo exporter at opset ``ONNX_OPSET_FFT`` (ONNX ``DFT``; needs ``onnxscript``,
+part of the ``onnx`` extra), a slower export (tens of seconds) of the same contract.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -43,6 +51,8 @@ __all__ = [
 
 RUNTIMES = ("torch", "onnx")
 ONNX_OPSET = 17
+ONNX_OPSET_FFT = 18
+"""Opset of the dynamo export of the FFT architecture (``lama``): DFT with onnxscript."""
 
 ProbsNetwork = Callable[[np.ndarray], np.ndarray]
 """(1, C, h, w) float32 encoded input -> (19, h, w) float32 class probabilities."""
@@ -70,6 +80,17 @@ def _import_onnxruntime() -> Any:
     return onnxruntime
 
 
+def _require_onnxscript() -> None:
+    try:
+        import onnxscript  # noqa: F401
+    except ImportError as exc:
+        raise ImportError(
+            "exporting the lama architecture (FFTs: dynamo exporter) needs onnxscript: "
+            "pip install 'planning-by-imagining[onnx]' (or pip install onnxscript); or run it "
+            "on the torch runtime"
+        ) from exc
+
+
 def export_onnx(
     model: InpaintNet,
     shape: tuple[int, int],
@@ -93,15 +114,25 @@ def export_onnx(
     buf = io.BytesIO()
     import warnings
 
-    with warnings.catch_warnings():
-        # The tracer warns about the shape checks it freezes: the graph is per shape by design.
+    fft = model.config.arch == "lama"
+    if fft:
+        _require_onnxscript()
+    onnx_log = logging.getLogger("torch.onnx")
+    level = onnx_log.level
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        # The tracer warns about the shape checks it freezes: the graph is per shape by design;
+        # the dynamo exporter logs about optional packages it does not need here.
         warnings.simplefilter("ignore")
-        torch.onnx.export(
-            head, (x,),
-            buf,  # type: ignore[arg-type]  # stub says path; the exporter also takes a file-like
-            input_names=["x"], output_names=["probs"],
-            opset_version=ONNX_OPSET, dynamo=False,
-        )
+        onnx_log.setLevel(logging.ERROR)
+        try:
+            torch.onnx.export(
+                head, (x,),
+                buf,  # type: ignore[arg-type]  # stub says path; the exporter takes a file-like
+                input_names=["x"], output_names=["probs"],
+                opset_version=ONNX_OPSET_FFT if fft else ONNX_OPSET, dynamo=fft, verbose=False,
+            )
+        finally:
+            onnx_log.setLevel(level)
     return _with_metadata(buf.getvalue(), {
         "imagine.config": json.dumps(model.config.to_dict()),
         "imagine.meta": json.dumps(meta or {}),

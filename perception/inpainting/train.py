@@ -34,6 +34,10 @@ same network wrapped in DistributedDataParallel:
   class weights and validation scores as one process would (and holds the same progress:
   rows, best score), N times faster. Rank 0 alone writes ``checkpoint.pt``, ``inpaint.pt``
   and ``log.csv`` and shows progress bars.
+* Batch norm (the ``lama`` and ``unet`` architectures) is synchronised over the processes
+  (``distributed.sync_batchnorm``), so its batch statistics are those of the global batch;
+  exactly so except in a step where a process holds a padding sample (a short last batch),
+  whose cells then enter the statistics, though never the loss.
 * ``--adversarial`` is refused with N > 1: the WGAN-GP critic step (gradient penalty through
   ``torch.autograd.grad``, random interpolates per batch) is not data-parallel here.
 """
@@ -60,7 +64,7 @@ from perception.atomic import atomic_write_text
 from perception.checkpoint import read_checkpoint, torch_save_atomic
 from perception.distributed import World
 from perception.inpainting.checkpoint import load_export, save_export, widen_inputs
-from perception.inpainting.config import NUM_CLASSES, InpaintConfig
+from perception.inpainting.config import ARCH_NAMES, NUM_CLASSES, InpaintConfig
 from perception.inpainting.data import (
     EpochBatchSampler,
     MaskConfig,
@@ -341,7 +345,8 @@ def _check_world(cfg: TrainConfig, world: World) -> None:
 
 
 def _build_nets(
-    cfg: TrainConfig, init_model: torch.nn.Module | None, device: torch.device, bf16: bool
+    cfg: TrainConfig, init_model: torch.nn.Module | None, device: torch.device, bf16: bool,
+    world: World = World(),
 ) -> _Nets:
     torch.manual_seed(cfg.seed)
     model = InpaintNet(cfg.model)
@@ -351,6 +356,12 @@ def _build_nets(
         except ValueError as exc:
             raise ValueError(f"--init {cfg.init}: {exc}") from exc
     model = model.to(device)
+    if world.distributed:
+        # global-batch statistics for the batch norms of lama / unet (deepfill has none);
+        # same parameters, buffers and state-dict keys
+        synced = distributed.sync_batchnorm(model, device)
+        assert isinstance(synced, InpaintNet)
+        model = synced
     if bf16:
         # torch's Module.to overloads omit the memory_format keyword its runtime accepts.
         model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -575,7 +586,7 @@ def _train(
     resolution = _resolution(train_files)
     val_files = _val_subset(val_files, cfg.val_max)
 
-    nets = _build_nets(cfg, init_model, device, run.bf16)
+    nets = _build_nets(cfg, init_model, device, run.bf16, world)
     if state is None:
         p = _fresh_progress(cfg, train_files, factor, show, world)
     else:
@@ -585,7 +596,8 @@ def _train(
         nets.ddp = DistributedDataParallel(nets.model, device_ids=ids)
     weights_dev = p.weights.to(device)
     meta = {
-        "name": "deepfill-v1-semantic",
+        "name": ARCH_NAMES[cfg.model.arch],
+        "arch": cfg.model.arch,
         "pool_factor": factor,
         "input_resolution_m": resolution,
         "working_resolution_m": resolution * factor,
