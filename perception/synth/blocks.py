@@ -298,6 +298,8 @@ class _BlockFiller:
         self.passage_mask = np.zeros(fr.shape, bool)
         blocks_lab_n, blocks_lab = cv2.connectedComponents(layers.block.astype(np.uint8), connectivity=4)
         self.passages()
+        if cfg.roadside_veg_prob > 0:
+            self.roadside_belts()
         parcels = _frontage_seeds(self.net, layers, fr, cfg, rng)
         plabel = _parcel_labels(parcels, layers, fr)
         deep = layers.block & (self.block_depth > cfg.parcel_depth_m)
@@ -334,6 +336,9 @@ class _BlockFiller:
                 self.park(sel)
                 continue
             r = rng.random()
+            if cfg.meadow_prob > 0 and r >= 1.0 - cfg.meadow_prob:
+                self.meadow(sel)
+                continue
             if r < cfg.lot_prob:
                 shallow = self.block_depth[sel] <= 32.0
                 lot_sel = (sel[0][shallow], sel[1][shallow])
@@ -363,6 +368,46 @@ class _BlockFiller:
                     self._scatter(sel, 0.3, lambda xy: self._tree_at(xy))
                     self._scatter(sel, self.cfg.field_shrub_density, lambda xy: self._bush(xy))
                     self._edge_belt(sel)
+
+    def meadow(self, sel: tuple[np.ndarray, np.ndarray]) -> None:
+        """Open grass land: terrain with a few shrubs and a lone tree here and there."""
+        self.layers.ground[sel] = TERRAIN
+        self._scatter(sel, self.cfg.field_shrub_density, lambda xy: self._bush(xy))
+        self._scatter(sel, 0.05, lambda xy: self._tree_at(xy))
+
+    def roadside_belts(self) -> None:
+        """Continuous thickets along some street sides, right at the block's street edge (the
+        hedgerows and shrub masses of real country and village roads): pieces 2-6 m long of
+        varying height and depth, with an occasional gap (gates, field entrances)."""
+        cfg, rng, net = self.cfg, self.rng, self.net
+        colour = np.array([0.2, 0.4, 0.15])
+        for e in net.edges:
+            for side, sign in ((0, 1.0), (1, -1.0)):
+                if rng.random() >= cfg.roadside_veg_prob:
+                    continue
+                park = 2.3 if e.parking[side] else 0.0
+                depth = _u(rng, cfg.roadside_veg_depth_m)
+                off = e.road_hw + park + e.verge[side] + e.sidewalk[side] + 0.35 + depth / 2
+                line = offset_polyline(resample(e.pts, 0.5), sign * off)
+                line = trim_polyline(line, net.clearance(e.a) + 3.0, net.clearance(e.b) + 3.0)
+                if len(line) < 4:
+                    continue
+                s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+                pos = 0.0
+                while pos < s[-1] - 1.0:
+                    piece = rng.uniform(2.0, 6.0)
+                    end = min(pos + piece, s[-1])
+                    if rng.random() >= cfg.roadside_veg_gap_prob:
+                        a = np.array([np.interp(pos, s, line[:, 0]), np.interp(pos, s, line[:, 1])])
+                        b = np.array([np.interp(end, s, line[:, 0]), np.interp(end, s, line[:, 1])])
+                        t = depth * rng.uniform(0.75, 1.25)
+                        hgt = _u(rng, cfg.roadside_veg_height_m)
+                        for ra, rb in _run_segments(a, b, self._ok_ground, min_len=0.8):
+                            self.scene.wall(ra, rb, hgt, t, 70, colour * rng.uniform(0.8, 1.2),
+                                            self.h)  # fmt: skip
+                    else:
+                        end = min(pos + rng.uniform(3.0, 8.0), s[-1])
+                    pos = end
 
     def back_buildings(self, sel, sl, sub: np.ndarray) -> None:
         """Deep land downtown: large buildings around paved courtyards."""

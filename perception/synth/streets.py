@@ -39,6 +39,12 @@ class StreetStyle:
     verge_prob: float = 0.4
     verge_width_m: tuple[float, float] = (1.0, 3.5)
     margin_m: float = 45.0
+    # "grid": a jittered, rotated grid (right-angle junctions). "organic": junctions scattered
+    # like villages grow, joined by a pruned Delaunay triangulation, so streets meet at oblique
+    # angles (at least ``min_junction_deg`` apart) and run in every direction.
+    layout: str = "grid"
+    min_junction_deg: float = 35.0
+    s_curve_prob: float = 0.0  # share of bowed streets that bend twice (an S)
 
 
 @dataclass(eq=False)
@@ -141,8 +147,13 @@ def _segments_cross(p: np.ndarray, q: np.ndarray, tol: float) -> bool:
 
 
 def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float) -> RoadNetwork:
-    """A jittered, rotated grid of streets inside ``size_m`` less the margin, with some links
-    dropped (keeping the network connected), some bowed, plus cul-de-sac spurs."""
+    """The street network of ``style.layout`` inside ``size_m`` less the margin: links dropped
+    (keeping the network connected), some bowed, plus cul-de-sac spurs and streets that leave
+    the world."""
+    if style.layout == "organic":
+        return _organic_network(style, rng, size_m)
+    if style.layout != "grid":
+        raise ValueError(f"unknown street layout {style.layout!r}; known: grid, organic")
     lo, hi = style.margin_m, size_m - style.margin_m
     span = hi - lo
     bx = rng.uniform(*style.block_m)
@@ -237,14 +248,137 @@ def generate_network(style: StreetStyle, rng: np.random.Generator, size_m: float
             e = _street(new_i, len(net.nodes) - 1, _bowed(p, far, 0.0), style, rng)
             e.stub = True
             net.edges.append(e)
-    # Every drivable dead end gets a turning bulb.
-    for k in range(len(node_arr)):
+    _add_bulbs(net, style, rng, len(node_arr))
+    return net
+
+
+def _add_bulbs(net: RoadNetwork, style: StreetStyle, rng: np.random.Generator, n_inner: int) -> None:
+    """Every drivable dead end among the first ``n_inner`` nodes gets a turning bulb."""
+    for k in range(n_inner):
         drivable = [i for i, _ in net.incident(k) if not net.edges[i].stub]
         if len(drivable) == 1 and k not in net.bulbs:
             net.bulbs[k] = float(rng.uniform(*style.bulb_radius_m))
     for k in list(net.bulbs):
-        if k >= len(node_arr) and net.degree(k) != 1:
+        if k >= n_inner and net.degree(k) != 1:
             del net.bulbs[k]
+
+
+def _poisson_disk(rng: np.random.Generator, lo: float, hi: float, spacing: float,
+                  tries: int = 4000) -> np.ndarray:  # fmt: skip
+    """Points (N, 2) in [lo, hi]^2 at least ``spacing`` metres apart (dart throwing)."""
+    pts: list[np.ndarray] = []
+    for _ in range(tries):
+        p = rng.uniform(lo, hi, 2)
+        if all(float(np.hypot(*(p - q))) >= spacing for q in pts):
+            pts.append(p)
+    return np.array(pts)
+
+
+def _bend(a: np.ndarray, b: np.ndarray, style: StreetStyle, rng: np.random.Generator) -> np.ndarray:
+    """Centre line a -> b: straight, bowed once, or (``s_curve_prob``) bent into an S."""
+    if rng.random() >= style.curve_prob:
+        return _bowed(a, b, 0.0)
+    length = float(np.hypot(*(b - a)))
+    bow = rng.uniform(-1, 1) * style.curve_frac * length
+    if rng.random() >= style.s_curve_prob:
+        return _bowed(a, b, bow)
+    mid = 0.5 * (a + b)
+    return np.concatenate([_bowed(a, mid, bow * 0.5), _bowed(mid, b, -bow * 0.5)[1:]])
+
+
+def _organic_network(style: StreetStyle, rng: np.random.Generator, size_m: float) -> RoadNetwork:
+    """Junctions from a Poisson-disk sample, linked by the Delaunay triangulation less its
+    long links and the links that meet another at less than ``style.min_junction_deg``, then
+    thinned like the grid (``drop_prob``, connected). The outer ring stays, and some of its
+    junctions send a street out of the world."""
+    from scipy.spatial import ConvexHull, Delaunay
+
+    lo, hi = style.margin_m, size_m - style.margin_m
+    spacing = float(rng.uniform(*style.block_m)) * 0.8
+    nodes = _poisson_disk(rng, lo, hi, spacing)
+    if len(nodes) < 4:
+        raise ValueError(f"world too small for organic streets {spacing:.0f} m apart")
+    tri = Delaunay(nodes)
+    links_set: set[tuple[int, int]] = set()
+    for simplex in tri.simplices:
+        for i in range(3):
+            a, b = int(simplex[i]), int(simplex[(i + 1) % 3])
+            links_set.add((min(a, b), max(a, b)))
+    ring = {int(k) for k in ConvexHull(nodes).vertices}
+    length = {lk: float(np.hypot(*(nodes[lk[0]] - nodes[lk[1]]))) for lk in links_set}
+    links = sorted(links_set, key=lambda lk: -length[lk])
+    alive = dict.fromkeys(links, True)
+
+    def live() -> list[tuple[int, int]]:
+        return [lk for lk in links if alive[lk]]
+
+    def try_drop(lk: tuple[int, int]) -> bool:
+        alive[lk] = False
+        if not _connected(len(nodes), live()):
+            alive[lk] = True
+            return False
+        return True
+
+    for lk in links:  # longest first: long links span blocks that should be filled
+        if length[lk] > 1.9 * spacing:
+            try_drop(lk)
+    min_ang = np.deg2rad(style.min_junction_deg)
+    for _ in range(3):
+        for k in range(len(nodes)):
+            inc = [lk for lk in live() if k in lk]
+            if len(inc) < 2:
+                continue
+            ang = {lk: float(np.arctan2(*(nodes[lk[0] + lk[1] - k] - nodes[k])[::-1])) for lk in inc}
+            order = sorted(inc, key=lambda lk: ang[lk])
+            for x, y in zip(order, order[1:] + order[:1], strict=True):
+                gap = (ang[y] - ang[x]) % (2 * np.pi)
+                if gap < min_ang and alive[x] and alive[y]:
+                    try_drop(x if length[x] >= length[y] else y)
+    n_drop = int(style.drop_prob * len(live()))
+    dropped = 0
+    for li in rng.permutation(len(links)):
+        lk = links[int(li)]
+        if dropped >= n_drop:
+            break
+        if not alive[lk] or (lk[0] in ring and lk[1] in ring):
+            continue
+        dropped += try_drop(lk)
+    final = live()
+    used = sorted({k for lk in final for k in lk})
+    remap = {k: n for n, k in enumerate(used)}
+    node_arr = nodes[used]
+    edges: list[Edge] = []
+    for a0, b0 in final:
+        a, b = remap[a0], remap[b0]
+        pts = _bend(node_arr[a], node_arr[b], style, rng)
+        if any(_segments_cross(pts[3:-3], e.pts, 12.0) for e in edges):
+            pts = _bowed(node_arr[a], node_arr[b], 0.0)
+        edges.append(_street(a, b, pts, style, rng))
+    net = RoadNetwork(node_arr, edges)
+    _add_culdesacs(net, style, rng, lo, hi)
+    n_inner = len(net.nodes)
+    centre = np.array([size_m / 2, size_m / 2])
+    for k0 in sorted(ring & set(used)):
+        if rng.random() < style.drop_prob:
+            continue
+        k = remap[k0]
+        p = net.nodes[k]
+        out = p - centre
+        phi = float(np.arctan2(out[1], out[0])) + rng.uniform(-0.4, 0.4)
+        d = np.array([np.cos(phi), np.sin(phi)])
+        t_exit = min(
+            ((0 - 10 - p[j]) / d[j] if d[j] < 0 else (size_m + 10 - p[j]) / d[j])
+            for j in (0, 1) if abs(d[j]) > 1e-9
+        )
+        far = p + d * t_exit
+        stub_pts = _bowed(p, far, 0.0)
+        if any(_segments_cross(stub_pts[15:], e.pts, 15.0) for e in net.edges):
+            continue
+        net.nodes = np.vstack([net.nodes, far[None]])
+        e = _street(k, len(net.nodes) - 1, stub_pts, style, rng)
+        e.stub = True
+        net.edges.append(e)
+    _add_bulbs(net, style, rng, n_inner)
     return net
 
 

@@ -39,7 +39,7 @@ from perception.synth.objects import Footprint, Scene
 from perception.synth.raster import RasterFrame, ground_mesh
 from perception.synth.streets import RoadNetwork, StreetStyle, generate_network, plan_route
 
-__all__ = ["WorldConfig", "PRESETS", "World", "SENSOR_HEIGHT_M", "CEILING_M", "RASTER_RES"]
+__all__ = ["WorldConfig", "PRESETS", "WORLD_V2_PRESETS", "WORLD_V3_PRESETS", "wander", "World", "SENSOR_HEIGHT_M", "CEILING_M", "RASTER_RES"]
 
 SENSOR_HEIGHT_M = 1.73
 CEILING_M = SENSOR_HEIGHT_M + BevConfig().z_max  # the BEV's height ceiling, above the road
@@ -83,6 +83,9 @@ class WorldConfig:
     corner_radius_m: float = 6.0
     curb_height_m: float = 0.13
     margin_m: float = 45.0
+    layout: str = "grid"  # or "organic": oblique junctions (streets.StreetStyle)
+    min_junction_deg: float = 35.0
+    s_curve_prob: float = 0.0
     # Parcels and buildings
     parcel_width_m: tuple[float, float] = (10.0, 18.0)
     setback_m: tuple[float, float] = (2.5, 7.0)
@@ -132,6 +135,13 @@ class WorldConfig:
     person_rate: float = 0.006  # per metre of sidewalk
     pole_spacing_m: tuple[float, float] = (25.0, 40.0)
     sign_prob: float = 0.6  # per junction arm
+    # World v3: roadside vegetation masses, meadows, a drive that wanders in its lane.
+    roadside_veg_prob: float = 0.0  # share of street sides lined by a continuous thicket
+    roadside_veg_depth_m: tuple[float, float] = (1.5, 4.0)
+    roadside_veg_height_m: tuple[float, float] = (1.5, 4.0)
+    roadside_veg_gap_prob: float = 0.12  # per 2-6 m piece of the thicket: a gap
+    meadow_prob: float = 0.0  # share of parcels left as open meadow (terrain, a few shrubs)
+    wander_m: float = 0.0  # amplitude of the car's slow drift across its lane (metres)
 
     def street_style(self) -> StreetStyle:
         return StreetStyle(
@@ -141,7 +151,8 @@ class WorldConfig:
             four_lane_prob=self.four_lane_prob, parking_prob=self.parking_prob,
             parking_width_m=self.parking_width_m, sidewalk_prob=self.sidewalk_prob,
             sidewalk_width_m=self.sidewalk_width_m, verge_prob=self.verge_prob,
-            verge_width_m=self.verge_width_m, margin_m=self.margin_m,
+            verge_width_m=self.verge_width_m, margin_m=self.margin_m, layout=self.layout,
+            min_junction_deg=self.min_junction_deg, s_curve_prob=self.s_curve_prob,
         )  # fmt: skip
 
     def to_dict(self) -> dict:
@@ -193,7 +204,50 @@ PRESETS: dict[str, WorldConfig] = {
         pole_spacing_m=(20.0, 35.0), sign_prob=0.7, hedge_height_m=(1.0, 2.4),
         edge_shrub_density=8.0, field_shrub_density=0.8,
     ),  # fmt: skip
+    # --- World v3: streets that look like real ones (oblique junctions, bends, narrow roads
+    # without parking lanes, thickets at the road edge, meadows, houses near the road) and a
+    # drive that is not on the lane's axis.
+    # Country roads: a single narrow carriageway through hedgerows, woods and meadows, with
+    # scattered houses and farms.
+    "rural": WorldConfig(
+        name="rural", layout="organic", block_m=(110.0, 160.0), drop_prob=0.3, curve_prob=0.7,
+        curve_frac=0.16, s_curve_prob=0.4, culdesac_prob=0.1, lane_width_m=(1.8, 2.3),
+        four_lane_prob=0.0, parking_prob=0.0, sidewalk_prob=0.08, sidewalk_width_m=(1.0, 1.6),
+        verge_prob=0.5, verge_width_m=(0.3, 1.5), corner_radius_m=5.0, curb_height_m=0.08,
+        parcel_width_m=(14.0, 30.0), setback_m=(2.0, 12.0), building_depth_m=(8.0, 14.0),
+        building_height_m=(4.0, 8.0), building_prob=0.5, park_prob=0.03, wood_prob=0.25,
+        lot_prob=0.01, paved_yard_prob=0.05, meadow_prob=0.35, backland_wood_prob=0.6,
+        street_tree_prob=0.25, hedge_prob=0.6, front_fence_prob=0.2, side_fence_prob=0.6,
+        parked_car_rate=0.3, driveway_car_prob=0.5, bicycle_rate=0.002, person_rate=0.002,
+        pole_spacing_m=(35.0, 60.0), sign_prob=0.4, roadside_veg_prob=0.85,
+        roadside_veg_depth_m=(3.0, 8.0), wander_m=0.45,
+    ),  # fmt: skip
+    # Villages and old suburbs: narrow streets meeting at odd angles, houses near the road
+    # behind hedges and front gardens, few sidewalks, cars in driveways.
+    "village": WorldConfig(
+        name="village", layout="organic", block_m=(80.0, 120.0), drop_prob=0.2, curve_prob=0.5,
+        curve_frac=0.12, s_curve_prob=0.25, culdesac_prob=0.15, lane_width_m=(2.0, 2.5),
+        four_lane_prob=0.0, parking_prob=0.05, sidewalk_prob=0.45, sidewalk_width_m=(1.2, 2.0),
+        verge_prob=0.4, verge_width_m=(0.5, 2.0), corner_radius_m=5.0, curb_height_m=0.1,
+        parcel_width_m=(11.0, 20.0), setback_m=(0.5, 5.0), building_height_m=(5.0, 10.0),
+        building_prob=0.85, attached_prob=0.15, park_prob=0.05, wood_prob=0.1, meadow_prob=0.12,
+        hedge_prob=0.7, street_tree_prob=0.4, parked_car_rate=0.4, driveway_car_prob=0.5,
+        roadside_veg_prob=0.6, roadside_veg_depth_m=(2.0, 6.0), wander_m=0.4,
+    ),  # fmt: skip
+    # Small towns: denser, two-lane streets with sidewalks, some parking, a few thickets.
+    "town": WorldConfig(
+        name="town", layout="organic", block_m=(70.0, 100.0), drop_prob=0.15, curve_prob=0.35,
+        curve_frac=0.1, s_curve_prob=0.2, culdesac_prob=0.1, lane_width_m=(2.4, 3.0),
+        four_lane_prob=0.05, parking_prob=0.2, sidewalk_prob=0.9, sidewalk_width_m=(1.5, 2.5),
+        verge_prob=0.4, verge_width_m=(0.5, 2.0), corner_radius_m=5.0, curb_height_m=0.13,
+        parcel_width_m=(10.0, 18.0), setback_m=(1.0, 5.0), building_height_m=(6.0, 15.0),
+        building_prob=0.9, attached_prob=0.4, park_prob=0.05, wood_prob=0.05, meadow_prob=0.03,
+        hedge_prob=0.5, street_tree_prob=0.5, parked_car_rate=0.5, roadside_veg_prob=0.4,
+        wander_m=0.35,
+    ),  # fmt: skip
 }
+WORLD_V2_PRESETS: tuple[str, ...] = ("suburb", "downtown", "residential")
+WORLD_V3_PRESETS: tuple[str, ...] = ("rural", "village", "town")
 
 
 @dataclass
@@ -264,6 +318,8 @@ class World:
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(int(rng))
         step = speed_mps * dt
         path = plan_route(self.network, gen, (n_frames - 1) * step + 5.0, self.config.corner_radius_m)
+        if self.config.wander_m > 0:
+            path = wander(path, gen, self.config.wander_m)
         s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
         t = np.arange(n_frames) * step + 2.0
         x = np.interp(t, s, path[:, 0])
@@ -310,6 +366,23 @@ class World:
     def on_road(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bool: which world points lie on road (class road, lane markings included)."""
         return self.frame.lookup(self.ground, x, y) == 40
+
+
+def wander(path: np.ndarray, rng: np.random.Generator, amplitude_m: float,
+           wavelength_m: tuple[float, float] = (40.0, 160.0)) -> np.ndarray:  # fmt: skip
+    """The dense drive ``path`` (M, 2) metres shifted sideways by a slow random drift of at most
+    ``amplitude_m``: three sinusoids of random wavelength and phase along the arc length, so
+    the car is seldom on the lane's axis and its heading turns a little against the road's."""
+    d = np.gradient(path, axis=0)
+    d /= np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
+    left = np.column_stack([-d[:, 1], d[:, 0]])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    lam = rng.uniform(*wavelength_m, 3)
+    phase = rng.uniform(0.0, 2 * np.pi, 3)
+    w = rng.uniform(0.5, 1.0, 3)
+    off = (w[:, None] * np.sin(2 * np.pi * s[None, :] / lam[:, None] + phase[:, None])).sum(0)
+    off *= amplitude_m / w.sum()
+    return path + left * off[:, None]
 
 
 def _name_key(name: str) -> int:
