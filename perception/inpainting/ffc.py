@@ -18,11 +18,14 @@ per-part convolutions).
 
 The FFT runs in float32 with autocast off (torch.fft has no bfloat16 kernels), ``norm="ortho"``
 so the spectrum's scale does not depend on the grid size. ONNX: the TorchScript exporter has
-no ``aten::fft_rfft2``; ``runtime.export_onnx`` uses the dynamo exporter (ONNX ``DFT``,
-opset 18) for this architecture.
+no ``aten::fft_rfft2``; for the export (``runtime.export_onnx``, one graph per grid shape) the
+FFTs are computed as products with the DFT matrices of that shape (``use_matmul_dft``,
+``rfft2_matmul`` / ``irfft2_matmul``: the same function up to float rounding).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
@@ -30,14 +33,73 @@ from torch.nn import functional as F
 
 from perception.inpainting.blocks import ConvBNReLU, upsample2
 
-__all__ = ["FourierUnit", "SpectralTransform", "FFC", "FFCResBlock", "FFCGenerator"]
+__all__ = [
+    "FourierUnit",
+    "SpectralTransform",
+    "FFC",
+    "FFCResBlock",
+    "FFCGenerator",
+    "dft_matrices",
+    "rfft2_matmul",
+    "irfft2_matmul",
+    "use_matmul_dft",
+]
+
+
+def dft_matrices(n: int, device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(cos, sin) of the orthonormal DFT of length ``n``: (n, n) float32 each,
+    ``cos[j, k] = cos(2 pi j k / n) / sqrt(n)`` (sin alike)."""
+    j = torch.arange(n, dtype=torch.float64, device=device)
+    angle = 2.0 * math.pi * torch.outer(j, j) / n
+    scale = 1.0 / math.sqrt(n)
+    return (torch.cos(angle) * scale).float(), (torch.sin(angle) * scale).float()
+
+
+def rfft2_matmul(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.fft.rfft2(x, norm="ortho")`` as matrix products: (B, C, H, W) real ->
+    (real, imag) parts, (B, C, H, W // 2 + 1) each. Plain MatMuls, so the TorchScript ONNX
+    exporter takes it (the matrices become constants of the per-shape graph)."""
+    h, w = x.shape[-2:]
+    k = w // 2 + 1
+    cw, sw = dft_matrices(w, x.device)
+    ch, sh = dft_matrices(h, x.device)
+    a = x @ cw[:, :k]  # the real FFT along W
+    b = -(x @ sw[:, :k])
+    return ch @ a + sh @ b, ch @ b - sh @ a  # then the complex DFT along H
+
+
+def irfft2_matmul(re: torch.Tensor, im: torch.Tensor, w: int) -> torch.Tensor:
+    """``torch.fft.irfft2(torch.complex(re, im), s=(H, w), norm="ortho")`` as matrix products:
+    (B, C, H, w // 2 + 1) each -> (B, C, H, w). Like ``irfft2``, the imaginary parts of the
+    zero and Nyquist columns are ignored."""
+    h, k = re.shape[-2:]
+    ch, sh = dft_matrices(h, re.device)
+    cw, sw = dft_matrices(w, re.device)
+    zr = ch @ re - sh @ im  # the inverse complex DFT along H
+    zi = ch @ im + sh @ re
+    weight = torch.full((k, 1), 2.0, device=re.device)
+    weight[0] = 1.0
+    if w % 2 == 0:
+        weight[-1] = 1.0
+    return zr @ (weight * cw[:k]) - zi @ (weight * sw[:k])
+
+
+def use_matmul_dft(module: nn.Module, enabled: bool = True) -> nn.Module:
+    """Switch every ``FourierUnit`` in ``module`` to the matrix-product DFT (the same function;
+    for export: ``runtime.export_onnx``) or back to ``torch.fft``; returns ``module``."""
+    for m in module.modules():
+        if isinstance(m, FourierUnit):
+            m.matmul_dft = enabled
+    return module
 
 
 class FourierUnit(nn.Module):
     """1x1 convolution in the frequency domain of the whole map.
 
     rfft2 (ortho) -> real and imaginary parts stacked as 2C channels -> 1x1 conv (no bias),
-    batch norm, ReLU -> back to complex -> irfft2 to the input's grid.
+    batch norm, ReLU -> back to complex -> irfft2 to the input's grid. ``matmul_dft``: the
+    transforms as matrix products (``rfft2_matmul``; the same function, O(HW(H+W)) instead of
+    O(HW log HW); set by ``use_matmul_dft`` for the ONNX export).
 
     Shape: (B, C, H, W) -> (B, C, H, W); any H, W.
     """
@@ -46,15 +108,22 @@ class FourierUnit(nn.Module):
         super().__init__()
         self.conv = nn.Conv2d(2 * channels, 2 * channels, 1, bias=False)
         self.bn = nn.BatchNorm2d(2 * channels)
+        self.matmul_dft = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, C, H, W)."""
         h, w = x.shape[-2:]
         with torch.autocast(x.device.type, enabled=False):
-            f = torch.fft.rfft2(x.float(), norm="ortho")  # (B, C, H, W // 2 + 1) complex
-            y = torch.cat([f.real, f.imag], dim=1)
-            y = F.relu(self.bn(self.conv(y)))
+            x = x.float()
+            if self.matmul_dft:
+                re, im = rfft2_matmul(x)
+            else:
+                f = torch.fft.rfft2(x, norm="ortho")  # (B, C, H, W // 2 + 1) complex
+                re, im = f.real, f.imag
+            y = F.relu(self.bn(self.conv(torch.cat([re, im], dim=1))))
             re, im = y.chunk(2, dim=1)
+            if self.matmul_dft:
+                return irfft2_matmul(re, im, w)
             return torch.fft.irfft2(torch.complex(re, im), s=(h, w), norm="ortho")
 
 

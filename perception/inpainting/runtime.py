@@ -15,19 +15,19 @@ optimisations on, ``threads`` intra-op threads; built from a torch model it expo
 each new working shape on first use (a few seconds), built from a file it serves only the
 file's shape. Needs the ``onnx`` extra (``pip install onnxruntime``).
 
-Architectures (``InpaintConfig.arch``): ``deepfill`` and ``unet`` are exported by the
-TorchScript exporter at opset ``ONNX_OPSET``; ``lama``'s FFTs (``torch.fft.rfft2`` /
-``irfft2``) have no TorchScript symbolic (``aten::fft_rfft2`` is unsupported), so it goes
-through the dynamo exporter at opset ``ONNX_OPSET_FFT`` (ONNX ``DFT``; needs ``onnxscript``,
-part of the ``onnx`` extra), a slower export (tens of seconds) of the same contract.
+Architectures (``InpaintConfig.arch``): all three export through the TorchScript exporter at
+opset ``ONNX_OPSET``. ``lama``'s FFTs (``torch.fft.rfft2`` / ``irfft2``) have no TorchScript
+symbolic (``aten::fft_rfft2`` is unsupported); its export computes them as products with
+the DFT matrices of the traced shape instead (``ffc.use_matmul_dft``: the same function, to
+1e-6). The dynamo exporter would take the FFTs (ONNX ``DFT``, opset 18, needs onnxscript),
+but its export took 80 s against 8 s and its graph ran slower on ONNX Runtime (558 against
+345 ms for the 128 x 128 lama network, 1 thread, docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
-import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,7 @@ import torch
 
 from perception.atomic import atomic_write_bytes
 from perception.inpainting.config import InpaintConfig
+from perception.inpainting.ffc import use_matmul_dft
 from perception.inpainting.model import InpaintNet
 
 __all__ = [
@@ -51,8 +52,6 @@ __all__ = [
 
 RUNTIMES = ("torch", "onnx")
 ONNX_OPSET = 17
-ONNX_OPSET_FFT = 18
-"""Opset of the dynamo export of the FFT architecture (``lama``): DFT with onnxscript."""
 
 ProbsNetwork = Callable[[np.ndarray], np.ndarray]
 """(1, C, h, w) float32 encoded input -> (19, h, w) float32 class probabilities."""
@@ -80,17 +79,6 @@ def _import_onnxruntime() -> Any:
     return onnxruntime
 
 
-def _require_onnxscript() -> None:
-    try:
-        import onnxscript  # noqa: F401
-    except ImportError as exc:
-        raise ImportError(
-            "exporting the lama architecture (FFTs: dynamo exporter) needs onnxscript: "
-            "pip install 'planning-by-imagining[onnx]' (or pip install onnxscript); or run it "
-            "on the torch runtime"
-        ) from exc
-
-
 def export_onnx(
     model: InpaintNet,
     shape: tuple[int, int],
@@ -109,30 +97,21 @@ def export_onnx(
     # Trace a contiguous fp32 copy: the caller's model may be channels-last or on a GPU.
     net = InpaintNet(model.config)
     net.load_state_dict({k: v.detach().cpu() for k, v in model.state_dict().items()})
+    use_matmul_dft(net)  # lama: FFTs as DFT-matrix products (module docstring); else no-op
     head = _ProbsHead(net.eval())
     x = torch.zeros((1, model.config.in_channels, h, w), dtype=torch.float32)
     buf = io.BytesIO()
     import warnings
 
-    fft = model.config.arch == "lama"
-    if fft:
-        _require_onnxscript()
-    onnx_log = logging.getLogger("torch.onnx")
-    level = onnx_log.level
-    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-        # The tracer warns about the shape checks it freezes: the graph is per shape by design;
-        # the dynamo exporter logs about optional packages it does not need here.
+    with warnings.catch_warnings():
+        # The tracer warns about the shape checks it freezes: the graph is per shape by design.
         warnings.simplefilter("ignore")
-        onnx_log.setLevel(logging.ERROR)
-        try:
-            torch.onnx.export(
-                head, (x,),
-                buf,  # type: ignore[arg-type]  # stub says path; the exporter takes a file-like
-                input_names=["x"], output_names=["probs"],
-                opset_version=ONNX_OPSET_FFT if fft else ONNX_OPSET, dynamo=fft, verbose=False,
-            )
-        finally:
-            onnx_log.setLevel(level)
+        torch.onnx.export(
+            head, (x,),
+            buf,  # type: ignore[arg-type]  # stub says path; the exporter also takes a file-like
+            input_names=["x"], output_names=["probs"],
+            opset_version=ONNX_OPSET, dynamo=False,
+        )
     return _with_metadata(buf.getvalue(), {
         "imagine.config": json.dumps(model.config.to_dict()),
         "imagine.meta": json.dumps(meta or {}),

@@ -223,8 +223,6 @@ def test_train_cli_arch_options(tiny_pairs: Path, tmp_path: Path, capsys) -> Non
 @pytest.mark.parametrize("arch", ["lama", "unet"])
 def test_onnx_export_matches_torch(arch: str, tmp_path: Path) -> None:
     pytest.importorskip("onnxruntime", reason="the onnx extra is not installed")
-    if arch == "lama":
-        pytest.importorskip("onnxscript", reason="the lama export needs onnxscript")
     from perception.inpainting.runtime import OnnxNetwork, export_onnx, read_onnx_metadata
 
     torch.manual_seed(0)
@@ -241,13 +239,9 @@ def test_onnx_export_matches_torch(arch: str, tmp_path: Path) -> None:
         np.testing.assert_allclose(runner(x.numpy()), want, atol=1e-5)
 
 
-# the dynamo export of lama takes tens of seconds on a busy machine: its direct export is tested
-# above, the CLI path only in the slow run
-@pytest.mark.parametrize("arch", [pytest.param("lama", marks=pytest.mark.slow), "unet"])
+@pytest.mark.parametrize("arch", ["lama", "unet"])
 def test_export_cli(arch: str, tmp_path: Path, capsys) -> None:
     pytest.importorskip("onnxruntime", reason="the onnx extra is not installed")
-    if arch == "lama":
-        pytest.importorskip("onnxscript", reason="the lama export needs onnxscript")
     weights = tmp_path / "w.pt"
     save_export(weights, InpaintNet(TINY[arch]), TINY[arch], {"pool_factor": 2})
     out = tmp_path / "w.onnx"
@@ -260,3 +254,45 @@ def test_export_cli(arch: str, tmp_path: Path, capsys) -> None:
     res = inp(pair["input"], pair["mask"])
     known = pair["input"] > 0
     assert np.array_equal(res.classes[known], pair["input"][known])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("arch", ["lama", "unet"])
+def test_two_processes_match_one_with_batch_norm(arch: str, tmp_path: Path, monkeypatch) -> None:
+    """Under torchrun the batch norms are synchronised: two processes on global batches of 4
+    (two full steps, no padding sample) match one process."""
+    from .conftest import write_pairs
+    from .test_ddp import TORCHRUN_ENV, _assert_close, _ckpt, _torchrun, _train_here
+
+    for name in TORCHRUN_ENV:
+        monkeypatch.delenv(name, raising=False)
+    pairs = tmp_path / "pairs"
+    write_pairs(pairs, {"00": 9, "10": 2}, size=32)
+    extra = ["--arch", arch, "--blocks", "1", "--levels", "3", "--max-steps", "2"]
+    _torchrun(pairs, tmp_path / "two", *extra)
+    _train_here(pairs, tmp_path / "one", *extra)
+    one, two = _ckpt(tmp_path / "one"), _ckpt(tmp_path / "two")
+    assert one["config"]["arch"] == two["config"]["arch"] == arch
+    assert any("running_mean" in k for k in one["model"])
+    _assert_close(one["model"], two["model"])  # weights and batch-norm running statistics
+
+
+@pytest.mark.parametrize("shape", [(32, 32), (16, 12), (15, 9)])
+def test_matmul_dft_equals_torch_fft(shape: tuple[int, int]) -> None:
+    from perception.inpainting.ffc import irfft2_matmul, rfft2_matmul, use_matmul_dft
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 3, *shape)
+    f = torch.fft.rfft2(x, norm="ortho")
+    re, im = rfft2_matmul(x)
+    torch.testing.assert_close(re, f.real, atol=1e-5, rtol=0)
+    torch.testing.assert_close(im, f.imag, atol=1e-5, rtol=0)
+    a, b = torch.randn_like(re), torch.randn_like(im)
+    want = torch.fft.irfft2(torch.complex(a, b), s=shape, norm="ortho")
+    torch.testing.assert_close(irfft2_matmul(a, b, shape[1]), want, atol=1e-5, rtol=0)
+    net = InpaintNet(TINY["lama"]).eval()
+    c, m = _batch(1, 32, 32)
+    with torch.inference_mode():
+        want_out = net(c, m).refined
+        got = use_matmul_dft(net)(c, m).refined
+    torch.testing.assert_close(got, want_out, atol=1e-5, rtol=1e-5)
