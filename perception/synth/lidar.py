@@ -33,6 +33,8 @@ import numba
 import numpy as np
 import open3d as o3d
 
+from perception.synth.coplanar import CoplanarTies
+
 __all__ = [
     "LidarConfig",
     "LidarScan",
@@ -148,7 +150,8 @@ for _raw, _rho in NIR_REFLECTIVITY.items():
 
 class MeshScene:
     """A ``RaycastingScene`` over one mesh plus its per-triangle attributes, built once per
-    world and shared by the lidar and the cameras."""
+    world and shared by the lidar and the cameras. Hits on coplanar triangles that touch are
+    settled by ``perception.synth.coplanar`` (Embree's pick among them depends on its BVH)."""
 
     def __init__(self, mesh: MeshLike, nthreads: int = 0) -> None:
         v = np.ascontiguousarray(mesh.vertices, dtype=np.float32)
@@ -171,6 +174,9 @@ class MeshScene:
         self.tri_instance = np.asarray(mesh.tri_instance, dtype=np.uint16)
         self.tri_albedo = np.asarray(mesh.tri_albedo, dtype=np.float32)
         self.nthreads = int(nthreads)
+        rows = np.column_stack([self.tri_class, self.tri_instance, self.tri_albedo])
+        attr = np.unique(rows, axis=0, return_inverse=True)[1].reshape(-1)  # order-free ids
+        self.ties = CoplanarTies.of(v, t, attr)
         bright = self.tri_albedo.mean(axis=1)
         self.tri_roughness = _ROUGH_LUT[self.tri_class]
         self.tri_reflectivity = np.clip(_NIR_LUT[self.tri_class] * (0.5 + bright), 0.02, 1.0)
@@ -189,7 +195,9 @@ class MeshScene:
         prim = ans["primitive_ids"].numpy().astype(np.int64)
         prim[prim == np.int64(self.scene.INVALID_ID)] = -1
         prim[~np.isfinite(t_hit)] = -1
-        return t_hit, prim, ans["primitive_normals"].numpy()
+        normals = ans["primitive_normals"].numpy()
+        self.ties.resolve(origins, dirs, t_hit, prim, normals)
+        return t_hit, prim, normals
 
     def occluded(self, origins: np.ndarray, dirs: np.ndarray, t_far: float = 1e4) -> np.ndarray:
         """Bool (N,): does anything lie on ``origins + t dirs`` for t in (0, t_far)?"""

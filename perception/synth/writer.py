@@ -84,6 +84,9 @@ __all__ = [
     "generate_sequence",
     "generate",
     "plan_shards",
+    "progress_steps",
+    "VOXEL_FRAME_STEPS",
+    "STEREO_FRAME_STEPS",
     "frame_name",
     "sequence_world",
     "sequence_speed",
@@ -99,6 +102,10 @@ TEST_SEQUENCE = 10
 TEST_SEQUENCE_PRESET = "suburb"
 
 _STREAM_WORLD, _STREAM_LIDAR, _STREAM_CAMERA, _STREAM_DRIVE = 0, 1, 2, 3
+# Progress steps, a scan counting 1: what a voxel frame and a stereo pair cost beside it in a
+# default run (measured: docs/DATA.md, "Progress").
+VOXEL_FRAME_STEPS = 14
+STEREO_FRAME_STEPS = 10
 FORMAT_VERSION = 1
 
 
@@ -385,7 +392,9 @@ class _SequenceWriter:
         self.stereo_frames = (
             set(range(n) if cfg.stereo_every_frame else voxel_frames) if cfg.stereo else set()
         )
-        pending = [v for v in voxel_frames if v in self.owned and not _done(paths.voxels(v))]
+        owned_voxel = [v for v in voxel_frames if v in self.owned]
+        pending = [v for v in owned_voxel if not _done(paths.voxels(v))]
+        self.voxel_frames_done = len(owned_voxel) - len(pending)  # on disk before this run
         self.plan = _VoxelPlan.of(pending, poses[:, :3, 3], vcfg)
         self._scene: MeshScene | None = None
         self._directions: np.ndarray | None = None
@@ -450,9 +459,10 @@ class _SequenceWriter:
         write_png(png, render_bev(classes))
         self.counts["bev"] += 1
 
-    def voxels_ready_at(self, f: int) -> None:
+    def voxels_ready_at(self, f: int, progress: Callable[[int], None] | None = None) -> None:
         """Write the voxel truth of every frame whose window ends at scan ``f``, then drop the
-        cached scans no pending voxel frame needs any more."""
+        cached scans no pending voxel frame needs any more; ``progress(VOXEL_FRAME_STEPS)``
+        after each voxel frame."""
         plan = self.plan
         for v in plan.ready_at.get(f, []):
             scans = [self.cache[int(j)] for j in plan.windows[v]]
@@ -463,6 +473,8 @@ class _SequenceWriter:
             write_voxel_bits(vinvalid, gt.invalid)
             write_voxel_bits(voccluded, gt.occluded)
             self.counts["vox"] += 1
+            if progress is not None:
+                progress(VOXEL_FRAME_STEPS)
             for j in plan.windows[v]:
                 users = plan.needed_by[int(j)]
                 users.discard(v)
@@ -479,9 +491,11 @@ def generate_sequence(
     nthreads: int = 0,
     frames: range | None = None,
 ) -> SequenceReport:
-    """Write (or complete) sequence ``seq`` under ``out/sequences/XX``. ``progress(n)`` is
-    called as frames finish; ``nthreads`` bounds the ray caster's threads (0 = all);
-    ``frames`` (a step-1 range, default all) limits the frames whose files this call writes."""
+    """Write (or complete) sequence ``seq`` under ``out/sequences/XX``. ``progress(n)`` counts
+    steps as they finish (``progress_steps``: per frame and per voxel frame, the voxel frames
+    already on disk at once); ``nthreads`` bounds the ray caster's threads (0 =
+    all); ``frames`` (a step-1 range, default all) limits the frames whose files this call
+    writes."""
     t0 = time.perf_counter()
     n = cfg.frames_per_sequence
     owned = range(n) if frames is None else frames
@@ -491,14 +505,16 @@ def generate_sequence(
     seq_dir.mkdir(parents=True, exist_ok=True)
     world, poses, calib, preset = _write_sequence_files(seq_dir, seq, cfg, make_world)
     writer = _SequenceWriter(_Paths(seq_dir), seq, cfg, world, poses, calib, nthreads, owned)
+    report = progress if progress is not None else _no_progress
+    if writer.voxel_frames_done:
+        report(VOXEL_FRAME_STEPS * writer.voxel_frames_done)
     for f in writer.frames():
         writer.scan(f)
         if f in owned:
             writer.stereo(f)
             writer.bev(f)
-        writer.voxels_ready_at(f)
-        if progress is not None and f in owned:
-            progress(1)
+            report(1 + (STEREO_FRAME_STEPS if f in writer.stereo_frames else 0))
+        writer.voxels_ready_at(f, report)
     c = writer.counts
     return SequenceReport(
         sequence=seq,
@@ -510,6 +526,20 @@ def generate_sequence(
         bev_written=c["bev"],
         seconds=time.perf_counter() - t0,
     )
+
+
+def _no_progress(n: int) -> None:
+    pass
+
+
+def progress_steps(cfg: SynthConfig, frames: range) -> int:
+    """The progress steps of writing ``frames`` of one sequence: one per frame (its scan and
+    truth BEV) plus ``STEREO_FRAME_STEPS`` where it has a stereo pair, ``VOXEL_FRAME_STEPS``
+    per voxel frame."""
+    every = cfg.voxel.every
+    n_voxel = len(range(-(-frames.start // every) * every, frames.stop, every))
+    n_stereo = 0 if not cfg.stereo else len(frames) if cfg.stereo_every_frame else n_voxel
+    return len(frames) + VOXEL_FRAME_STEPS * n_voxel + STEREO_FRAME_STEPS * n_stereo
 
 
 def plan_shards(cfg: SynthConfig, seqs: list[int], parallelism: int) -> list[tuple[int, range]]:
@@ -535,7 +565,7 @@ def _shard(
     returns at once, without building its world)."""
     t0 = time.perf_counter()
     if _shard_done(Path(out) / "sequences" / f"{seq:02d}", seq, frames, cfg):
-        progress(len(frames))
+        progress(progress_steps(cfg, frames))
         preset = preset_for_sequence(seq, cfg.preset)
         return SequenceReport(seq, preset, len(frames), 0, 0, 0, 0, time.perf_counter() - t0)
     whole = len(frames) == cfg.frames_per_sequence
@@ -593,7 +623,8 @@ def generate(
     backend: Backend | None = None,
 ) -> list[SequenceReport]:
     """Generate ``sequences`` under ``out`` on ``backend`` (default: ``jobs`` processes, one
-    shard each at a time; ``perception.parallel``), one tqdm bar over all frames. Shards: see
+    shard each at a time; ``perception.parallel``), one tqdm bar over all the work (steps:
+    ``progress_steps``). Shards: see
     ``plan_shards``. Returns one report per sequence (its shards' summed), in sequence order.
     ``make_world`` must be a module-level function when the backend is not serial."""
     from tqdm import tqdm
@@ -606,8 +637,12 @@ def generate(
     plan = plan_shards(cfg, seqs, 1 if backend.kind == "serial" else backend.parallelism)
     nthreads = backend.threads_per_worker() if len(plan) > 1 else 0
     shards = [Shard(_shard, (str(out), s, r, cfg, make_world, nthreads)) for s, r in plan]
-    total = len(seqs) * cfg.frames_per_sequence
-    bar = tqdm(total=total, unit="frame", desc="synth", disable=not show_progress)
+    total = sum(progress_steps(cfg, r) for _, r in plan)
+    # steps, not frames: a voxel frame (its 70 m window of scans accumulated, its visibility
+    # masks) weighs VOXEL_FRAME_STEPS scans and a stereo pair STEREO_FRAME_STEPS, so the bar
+    # does not stall near its end, where the voxel frames whose windows reach the last scans
+    # are written
+    bar = tqdm(total=total, unit="step", desc="synth", disable=not show_progress)
     try:
         parts: list[SequenceReport] = run_shards(shards, backend, progress=bar.update)
     finally:

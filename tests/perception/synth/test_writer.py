@@ -39,6 +39,7 @@ from perception.synth.writer import (
     generate_sequence,
     plan_shards,
     preset_for_sequence,
+    progress_steps,
     read_manifest,
     sequence_rng,
     sequence_world,
@@ -259,7 +260,8 @@ def test_a_finished_shard_is_skipped(tmp_path: Path, written: Path) -> None:
     (out / "sequences" / "04" / "velodyne" / "000007.bin").unlink()
     seen: list[int] = []
     early = _shard(str(out), 4, range(0, 5), CFG, no_world, 1, seen.append)  # still complete
-    assert (early.frames, early.scans_written, sum(seen)) == (5, 0, 5)
+    assert (early.frames, early.scans_written) == (5, 0)
+    assert sum(seen) == progress_steps(CFG, range(0, 5))  # its frames' steps, counted at once
     with pytest.raises(AssertionError, match="must not build its world"):
         _shard(str(out), 4, range(5, 11), CFG, no_world, 1, seen.append)
     (r,) = generate(out, CFG, [4], make_world=toy_world, show_progress=False)
