@@ -12,6 +12,12 @@ One pair per voxel frame, ``OUT/XX/NNNNNN.npz``:
 Beside it ``NNNNNN.png`` previews input | input with mask | target (| target_world).
 Existing pairs are skipped (their statistics still enter the summary), frames with a missing
 file are skipped with a warning, a corrupt file stops the run with an error naming it.
+
+``OUT/XX/index.json`` records, per pair written or summarised, the pair file's size and
+mtime and its statistics, under the grid and BEV settings of the run. A pair that index
+vouches for (same settings, the file unchanged, its preview there when previews are on) is
+up to date: a rerun takes its statistics from the index without opening it, so a rerun on a
+finished folder reads no scan, voxel or pair file and starts no worker.
 With ``jobs`` / ``backend`` (``--jobs``, ``--ray``: ``perception.parallel``) the frames are
 shared out in chunks of one sequence each; the pairs and the summary do not depend on it.
 """
@@ -58,6 +64,8 @@ __all__ = [
 ]
 
 PAIR_KEYS: tuple[str, ...] = ("input", "mask", "target", "meta")
+INDEX_NAME = "index.json"  # OUT/XX/index.json: the pairs' statistics, see the module docstring
+_INDEX_FORMAT = 1
 
 
 def grid_for_resolution(resolution: float, base: GridSpec = DEFAULT_GRID) -> GridSpec:
@@ -373,6 +381,76 @@ def _chunks(tasks: list[FrameTask], parallelism: int) -> list[tuple[FrameTask, .
     return out
 
 
+def _stamp(path: Path) -> list[int] | None:
+    """[size, mtime_ns] of a file, None when it is not there."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return [st.st_size, st.st_mtime_ns]
+
+
+def _index_settings(grid: GridSpec, bev: BevConfig) -> dict:
+    return {"format": _INDEX_FORMAT, "grid": grid.to_dict(), "bev_config": asdict(bev)}
+
+
+def _read_index(path: Path, settings: dict) -> dict[str, dict]:
+    """frame name -> entry of a sequence's index.json, {} when absent, unreadable or made
+    with other settings."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(doc, dict) or doc.get("settings") != settings:
+        return {}
+    frames = doc.get("frames")
+    return frames if isinstance(frames, dict) else {}
+
+
+def _from_index(task: FrameTask, entry: dict | None) -> FrameResult | None:
+    """The ``existing`` result of an up-to-date pair from its index entry, else None."""
+    if entry is None or entry.get("npz") != _stamp(task.npz_path):
+        return None
+    if task.preview and not task.png_path.is_file():
+        return None  # the preview is to be restored: the pair has to be read
+    share = entry.get("mask_share")
+    hist = entry.get("target_hist")
+    if not isinstance(hist, list) or len(hist) != NUM_TRAIN:
+        return None
+    return FrameResult(task.seq, task.frame, "existing",
+                       mask_share=math.nan if share is None else float(share),
+                       target_hist=[int(v) for v in hist])  # fmt: skip
+
+
+def _missing_input(task: FrameTask) -> str | None:
+    """The error ``build_pair`` would stop at for want of a file (the first of scan, labels,
+    voxel labels that is not there), or None."""
+    stem = f"{task.frame:06d}"
+    p = task.seq_path
+    for path in (p / "velodyne" / f"{stem}.bin", p / "labels" / f"{stem}.label",
+                 p / "voxels" / f"{stem}.label"):  # fmt: skip
+        if not path.is_file():
+            return f"{path}: no such file"
+    return None
+
+
+def _write_indexes(out: Path, settings: dict, results: list[FrameResult]) -> None:
+    """Rewrite each sequence's index.json from this run's results (pairs on disk only)."""
+    by_seq: dict[str, dict[str, dict]] = {}
+    for r in results:
+        if r.status == "missing":
+            continue
+        stamp = _stamp(out / r.seq / f"{r.frame:06d}.npz")
+        if stamp is None:
+            continue
+        share = None if math.isnan(r.mask_share) else r.mask_share
+        by_seq.setdefault(r.seq, {})[f"{r.frame:06d}"] = {
+            "npz": stamp, "mask_share": share, "target_hist": r.target_hist,
+        }  # fmt: skip
+    for seq, frames in by_seq.items():
+        atomic_write_json(out / seq / INDEX_NAME, {"settings": settings, "frames": frames})
+
+
 def build_dataset(
     root: str | Path,
     sequences: list[str],
@@ -395,17 +473,32 @@ def build_dataset(
             raise ValueError(f"--jobs must be >= 1, got {jobs}")
         backend = Backend("serial" if jobs == 1 else "processes", jobs)
     tasks = list(_tasks(root, sequences, out, grid, bev, preview))
-    parallelism = 1 if backend.kind == "serial" else backend.parallelism
-    shards = [Shard(_process_chunk, (chunk,)) for chunk in _chunks(tasks, parallelism)]
-    bar = tqdm(total=len(tasks), desc="pairs", unit="frame", disable=not progress)
-    try:
-        # the platform's start method, as before (fork on Linux: no re-import, no main guard)
-        chunks: list[list[FrameResult]] = run_shards(
-            shards, backend, progress=bar.update, start_method=None
-        )
-    finally:
-        bar.close()
-    results = [r for chunk in chunks for r in chunk]
+    settings = _index_settings(grid, bev)
+    indexes = {name: _read_index(out / name / INDEX_NAME, settings) for name in sequences}
+    results: list[FrameResult] = []
+    todo: list[FrameTask] = []
+    for t in tasks:
+        known = _from_index(t, indexes.get(t.seq, {}).get(f"{t.frame:06d}"))
+        if known is None and not t.npz_path.is_file() and (why := _missing_input(t)):
+            known = FrameResult(t.seq, t.frame, "missing", missing=why)  # as process_frame
+        if known is None:
+            todo.append(t)
+        else:
+            results.append(known)
+    if todo:  # nothing to do (a finished folder): no worker, no Ray, no bar
+        parallelism = 1 if backend.kind == "serial" else backend.parallelism
+        shards = [Shard(_process_chunk, (chunk,)) for chunk in _chunks(todo, parallelism)]
+        bar = tqdm(total=len(tasks), initial=len(results), desc="pairs", unit="frame",
+                   disable=not progress)  # fmt: skip
+        try:
+            # the platform's start method, as before (fork on Linux: no re-import, no main guard)
+            chunks: list[list[FrameResult]] = run_shards(
+                shards, backend, progress=bar.update, start_method=None
+            )
+        finally:
+            bar.close()
+        results += [r for chunk in chunks for r in chunk]
+        _write_indexes(out, settings, results)
     for r in results:
         if r.status == "missing":
             tqdm.write(f"warning: skipping {r.seq}/{r.frame:06d}: {r.missing}", file=sys.stderr)

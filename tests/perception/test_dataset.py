@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -213,3 +214,48 @@ def test_world_truth_png_and_finer_grid(tmp_path: Path) -> None:
     np.savez_compressed(seq / "bev_truth" / "000015.npz", other=truth)
     with pytest.raises(ValueError, match="no key 'classes'"):
         _read_world_truth(seq, 15, DEFAULT_GRID)
+
+
+def test_rerun_on_a_finished_folder_reads_no_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every pair written and indexed: a rerun takes the statistics from OUT/XX/index.json,
+    opens no scan, voxel or pair file and starts no shard; a pair changed on disk (or with
+    other settings) is read again."""
+    import perception.dataset as ds
+
+    seq = make_sequence(tmp_path / "kitti", frames=11)
+    (seq / "labels" / "000010.label").unlink()  # a frame that stays missing
+    out = tmp_path / "pairs"
+    first = build_dataset(tmp_path / "kitti", ["00"], out, progress=False, jobs=2)
+    assert (out / "00" / "index.json").is_file()
+
+    def forbidden(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a finished folder was decoded again")
+
+    for name in ("read_scan", "read_labels", "read_voxel_labels", "read_voxel_bits",
+                 "read_pair", "build_pair"):  # fmt: skip
+        monkeypatch.setattr(ds, name, forbidden)
+    monkeypatch.setattr(ds, "run_shards", lambda shards, *a, **k: forbidden() if shards else [])
+    again = build_dataset(tmp_path / "kitti", ["00"], out, progress=False, jobs=2)
+    assert again.count("existing") == 2 and again.count("written") == 0
+    assert again.count("missing") == 1 and "000010.label" in again.results[-1].missing
+    d1, d2 = first.to_dict(), again.to_dict()
+    assert d2["pairs_skipped_existing"] == 2 and d1["pairs_written"] == 2
+    for key in ("mask_share_mean", "mask_share_std", "target_class_histogram", "missing"):
+        assert d2[key] == d1[key]
+    monkeypatch.undo()
+
+    # A pair rewritten behind the index's back is read, not trusted.
+    pair = out / "00" / "000005.npz"
+    pair.write_bytes(pair.read_bytes())
+    os.utime(pair, ns=(1, 1))
+    reads: list[Path] = []
+    real = ds.read_pair
+    monkeypatch.setattr(ds, "read_pair", lambda p: reads.append(Path(p)) or real(p))
+    build_dataset(tmp_path / "kitti", ["00"], out, progress=False)
+    assert reads == [pair]
+    # Other settings: the index does not vouch for the pairs.
+    reads.clear()
+    build_dataset(tmp_path / "kitti", ["00"], out, progress=False, bev=BevConfig(min_points=2))
+    assert sorted(reads) == [out / "00" / "000000.npz", pair]
