@@ -65,7 +65,8 @@ def _register_stereo(subparsers: argparse._SubParsersAction) -> None:
             "set's semantic_2, the same BEV rule) on ROOT's image_2/image_3 of that frame and "
             "write OUT/XX/NNNNNN.npz with the stereo input and mask and the pair's targets. "
             "Train on lidar and stereo pairs together with 'imagine train --data PAIRS OUT'. "
-            "Resumable: files built from the same label source are kept."
+            "Resumable: files built from the same label source are kept. Shards: one per "
+            "sequence (--jobs, --ray); the files do not depend on them."
         ),
     )
     p.add_argument("--pairs", type=Path, required=True, help="lidar pair folder (XX/NNNNNN.npz)")
@@ -85,6 +86,7 @@ def _register_stereo(subparsers: argparse._SubParsersAction) -> None:
         "--seg-weights", type=Path, default=None,
         help="segmenter weights (default weights/segmenter.pt)",
     )  # fmt: skip
+    add_backend_arguments(p, "sequences")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_stereo)
 
@@ -94,13 +96,16 @@ def run_stereo(args: argparse.Namespace) -> int:
     from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
 
     src = StereoSource(Path(args.root), args.labels, args.seg_weights)
+    backend = backend_for(args.jobs, args.ray)
     why = stereo_unavailable(src)
     if why is not None:
         raise ValueError(f"stereo pairs {why}")
     frames = load_frames(args.pairs, parse_sequences(args.sequences))
     if not frames:
         raise ValueError(f"{args.pairs}: no pairs in sequences {args.sequences}")
-    done, skipped = build_stereo_pairs(src, frames, args.out, progress=not args.quiet)
+    done, skipped = build_stereo_pairs(
+        src, frames, args.out, progress=not args.quiet, backend=backend
+    )
     for line in skipped:
         print(f"skipped {line}")
     print(f"{len(done)} stereo pairs in {args.out} ({len(skipped)} frames skipped)")

@@ -1,5 +1,6 @@
 """Run independent shards (a picklable function and its arguments) serially, on a local
-process pool or on Ray: the one executor of ``imagine synth`` and ``imagine dataset``.
+process pool or on Ray: the one executor of ``imagine synth``, ``imagine dataset``,
+``imagine stereo-pairs`` and ``imagine reproduce``.
 
 A shard is ``Shard(fn, args)``, called as ``fn(*args, progress=report)`` where ``report(n)``
 counts ``n`` units of work done (frames); ``fn`` must be a module-level function (it is
@@ -19,6 +20,9 @@ Backends (``Backend``, usually from ``backend_for(jobs, ray)``, i.e. ``--jobs`` 
   of which must have this package installed and see the output folder under the same path
   (a shared file system). Progress per unit through a small counter actor. Ray is imported
   only here, only for this backend (``pip install 'planning-by-imagining[ray]'``).
+
+``session(backend)`` keeps one Ray up over several ``run_shards`` calls (a command with
+stages); without it each call starts and stops its own local Ray.
 
 This module imports nothing heavy at import time: the CLI parsers use ``add_backend_arguments``.
 """
@@ -48,6 +52,7 @@ __all__ = [
     "add_backend_arguments",
     "backend_for",
     "run_shards",
+    "session",
 ]
 
 LOCAL_RAY = "local"  # --ray without an address: a Ray started for this run on this machine
@@ -163,7 +168,33 @@ def _ignore(n: int) -> None:
     pass
 
 
+@contextlib.contextmanager
+def session(backend: Backend) -> Iterator[None]:
+    """Keep ``backend``'s Ray up across several ``run_shards`` calls (a command with stages,
+    e.g. ``imagine reproduce``): started here, stopped on exit; nothing for other backends."""
+    if backend.kind != "ray":
+        yield
+        return
+    with _ray_session(backend):
+        yield
+
+
 # -- process pool --------------------------------------------------------------------------
+
+
+def _exit_with_parent(parent: int, poll_s: float = 1.0) -> None:
+    """Pool-worker initializer: end this worker once its parent process is gone. A killed
+    ``imagine synth`` would otherwise leave its workers finishing their shards into the
+    output folder, behind the back of the next run."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _pool_call(fn: Callable[..., Any], args: tuple[Any, ...], q: Any) -> Any:
@@ -176,7 +207,8 @@ def _run_processes(
     ctx = mp.get_context(start_method)
     with (
         ctx.Manager() as manager,
-        ProcessPoolExecutor(max_workers=min(workers, len(shards)), mp_context=ctx) as pool,
+        ProcessPoolExecutor(max_workers=min(workers, len(shards)), mp_context=ctx,
+                            initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool,
     ):
         q = manager.Queue()
         futures: list[Future[Any]] = [pool.submit(_pool_call, s.fn, s.args, q) for s in shards]

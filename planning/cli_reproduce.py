@@ -1,4 +1,4 @@
-"""``imagine reproduce``: the method's whole evaluation on the held-out sequence, written as the
+"""``imagine reproduce``: the method's whole evaluation on the held-out sequences, written as the
 ``## Reproduction`` section of a results file. See ``planning.results.run`` for what it does
 and the output layout."""
 
@@ -9,6 +9,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from perception.parallel import add_backend_arguments
 from planning.probabilistic import DEFAULT_LAMBDAS
 
 __all__ = ["register", "run_reproduce"]
@@ -45,17 +46,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="The method's evaluation end to end (inpainting scores, Table 1 over many scenes, "
         "figures) written to a results Markdown section.",
         description=(
-            "On the test sequence 10 of a BEV pair folder: score the inpainting (mIoU in the "
+            "On the test sequences of a BEV pair folder (default 10; several = held-out "
+            "worlds, the confidence intervals over the scenes of all of them): score the inpainting (mIoU in the "
             "mask, per-class IoU, obstacle accuracy) against nearest and majority fills; run "
             "the replanning study (the method's Table 1) on many scenes for the input, "
             "inpainted (trust-aware), argmax (the method's walls), nearest-fill and GT maps with bootstrap confidence "
             "intervals; draw the method's Figures 4 and 5; and, only when --docs FILE is given, "
-            "replace the '## Reproduction' section of FILE. Resumable: finished scenes are read back from --out."
+            "replace the '## Reproduction' section of FILE. Resumable: finished scenes are read back from --out. "
+            "Scenes run serially, on --jobs processes or as Ray tasks (--ray); the results do not "
+            "depend on them."
         ),
     )
     p.add_argument("--data", required=True, metavar="DIR",
                    help="BEV pair folder made by 'imagine dataset' (DIR/XX/NNNNNN.npz); "
-                   "sequence 10 is the test set, 00-09 are used to choose lambda.")
+                   "--test-sequences are the test set, --lambda-sequences choose lambda.")
+    p.add_argument("--test-sequences", default="10", metavar="SPEC",
+                   help="Held-out test sequences, e.g. 10 (default) or 10-13 (several worlds: "
+                   "--scenes is shared out between them).")
+    p.add_argument("--lambda-sequences", default="00-09", metavar="SPEC",
+                   help="Sequences whose scenes choose the trust cost model (default 00-09); "
+                   "must not overlap --test-sequences.")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="Output folder: results.json, reproduction.md, img/, and the caches "
                    "that make a rerun skip finished work.")
@@ -86,13 +96,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true",
                    help="Reduced study for a smoke test: 3 scenes x 5 trials, 2 training scenes "
                    "x 3 trials for lambda, 8 pairs scored, no stereo (explicit options win).")
-    p.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="Worker processes for the simulations (default 1); results do not "
-                   "depend on it.")
+    add_backend_arguments(p, "scenes (stereo BEVs: whole sequences)")
     p.add_argument("--seed", type=int, default=0, metavar="S",
                    help="Seed of the trials and the bootstrap (default 0).")
     p.add_argument("--scenes", type=int, default=None, metavar="N",
-                   help="Test frames in the planning study (default 30; --quick 3).")
+                   help="Test frames in the planning study, shared out between the test "
+                   "sequences (default 30; --quick 3).")
     p.add_argument("--trials", type=int, default=None, metavar="N",
                    help="Trials per start mode and scene (default 50; --quick 5).")
     p.add_argument("--train-scenes", type=int, default=None, metavar="N",
@@ -141,6 +150,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_reproduce(args: argparse.Namespace) -> int:
     # Imported here: torch and numba come with them, and ``imagine --help`` only registers.
     from perception.inpainting.infer import default_weights
+    from perception.sequences import parse_sequences
     from planning.results.run import ReproConfig, reproduce, with_quick
     from planning.simulate import SimConfig
 
@@ -158,7 +168,10 @@ def run_reproduce(args: argparse.Namespace) -> int:
         stereo_labels=args.stereo_labels,
         stereo_geometry=args.stereo_geometry,
         seg_weights=Path(args.seg_weights) if args.seg_weights else None,
+        test_sequences=tuple(parse_sequences(args.test_sequences, "--test-sequences")),
+        lambda_sequences=tuple(parse_sequences(args.lambda_sequences, "--lambda-sequences")),
         jobs=args.jobs,
+        ray=args.ray,
         seed=args.seed,
         lambdas=tuple(args.lambdas),
         lam=args.lam,

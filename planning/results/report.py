@@ -30,6 +30,7 @@ __all__ = [
     "figure4_rows",
     "figure5_row",
     "write_figure",
+    "format_sequences",
     "section_markdown",
     "replace_section",
     "update_section",
@@ -102,6 +103,31 @@ def write_figure(path: Path, rows: list[list[np.ndarray]], columns: Sequence[str
     write_png(path, example_grid(rows, columns))
 
 
+def format_sequences(seqs: Sequence[str]) -> str:
+    """``["00", "01", "02", "05"]`` -> ``"00-02, 05"``: runs of consecutive sequences as
+    ranges (the ``--sequences`` syntax)."""
+    nums = sorted({int(q) for q in seqs})
+    parts: list[str] = []
+    i = 0
+    while i < len(nums):
+        j = i
+        while j + 1 < len(nums) and nums[j + 1] == nums[j] + 1:
+            j += 1
+        parts.append(f"{nums[i]:02d}" if i == j else f"{nums[i]:02d}-{nums[j]:02d}")
+        i = j + 1
+    return ", ".join(parts)
+
+
+def _test_sequences(doc: Mapping) -> list[str]:
+    """The test sequences of a results document (older ones name a single ``sequence``)."""
+    t = doc["test"]
+    return list(t.get("sequences") or str(t["sequence"]).split(","))
+
+
+def _lambda_sequences(doc: Mapping) -> str:
+    return format_sequences(doc["test"].get("lambda_sequences") or [f"{i:02d}" for i in range(10)])
+
+
 def _summary(d: Mapping) -> MapSummary:
     def stat(s: Mapping) -> Stat:
         return Stat(s["mean"], s["std"], int(s["n"]))
@@ -170,10 +196,10 @@ def _cuts_table(overall: Mapping) -> list[str]:
     return lines + [""]
 
 
-def _bucket_table(buckets: Mapping) -> list[str]:
+def _bucket_table(buckets: Mapping, name: str = "bucket") -> list[str]:
     cols = list(COLUMNS)
     lines = [
-        "| bucket | start | scenes | " + " | ".join(cols) + " |",
+        f"| {name} | start | scenes | " + " | ".join(cols) + " |",
         "|---|---|---:|" + "---:|" * len(cols),
     ]
     for b, per_mode in buckets.items():
@@ -203,6 +229,9 @@ def _planning_md(p: Mapping, title: str, targets_title: str) -> list[str]:
               *_cuts_table(p["overall"]),
               "By difficulty bucket, path steps / replans (paired means):", "",
               *_bucket_table(p["buckets"])]
+    if p.get("sequences"):
+        lines += ["By test sequence, path steps / replans (paired means):", "",
+                  *_bucket_table(p["sequences"], "sequence")]
     lines += [targets_title, "", "| target (inpainted vs baseline) | fixed start | random start "
               "| |", "|---|---:|---:|---|"]
     for row in p["targets"]:
@@ -227,8 +256,9 @@ def _intro_md(doc: Mapping) -> list[str]:
         f"{doc['weights']['version']}, network at 1/{doc['weights']['pool_factor']} of the map "
         "resolution).",
         "",
-        f"Test sequence {doc['test']['sequence']}: {doc['test']['pairs']} pairs "
-        f"({doc['test']['train_pairs']} training pairs in 00-09). Planning on a "
+        f"{_test_set_md(doc)} "
+        f"({doc['test']['train_pairs']} training pairs in {_lambda_sequences(doc)}, where the "
+        "trust cost model is chosen). Planning on a "
         f"{grid['shape'][0]}x{grid['shape'][1]} grid of {grid['cell_m']:g} m cells (the map grid"
         + (f" pooled by {grid['factor']}, a coarse cell occupied if any fine cell is"
            if grid["factor"] > 1 else "")
@@ -249,6 +279,18 @@ def _intro_md(doc: Mapping) -> list[str]:
         "",
     ]
     return lines
+
+
+def _test_set_md(doc: Mapping) -> str:
+    """'Test sequence 10: 96 pairs.' or, with several held-out worlds, their list and pairs
+    per sequence."""
+    seqs = _test_sequences(doc)
+    t = doc["test"]
+    if len(seqs) == 1:
+        return f"Test sequence {seqs[0]}: {t['pairs']} pairs"
+    per = t.get("pairs_per_sequence", {})
+    return (f"Test sequences {', '.join(seqs)} ({len(seqs)} held-out worlds): {t['pairs']} pairs"
+            + (" (" + ", ".join(f"{q}: {per[q]}" for q in seqs if q in per) + ")" if per else ""))
 
 
 def _inpainting_md(doc: Mapping) -> list[str]:
@@ -284,14 +326,23 @@ def _scenes_md(doc: Mapping) -> list[str]:
     """How the planning scenes were chosen, and the aggregate planning tables."""
     lid = doc["planning"]["lidar"]
     sc = lid["scenes"]
+    seqs = _test_sequences(doc)
+    if len(seqs) == 1:
+        rule = (f"Rule: the {doc['test']['pairs']} test frames sorted by difficulty (the share "
+                f"of the hull that is unknown), {len(sc)} frames at evenly spaced quantiles")
+    else:
+        per = {q: sum(x["sequence"] == q for x in sc) for q in seqs}
+        rule = (f"Rule: {len(sc)} scenes shared out evenly between the {len(seqs)} test "
+                "sequences (" + ", ".join(f"{q}: {n}" for q, n in per.items()) + "); within "
+                "each, its frames sorted by difficulty (the share of the hull that is unknown) "
+                "and taken at evenly spaced quantiles; the intervals below run over the scenes "
+                "of all test sequences together")
     lines = [
         "### Planning: scenes",
         "",
-        f"Rule: the {doc['test']['pairs']} test frames sorted by difficulty (the share of the "
-        f"hull that is unknown), {len(sc)} frames at evenly spaced quantiles; easy / medium / "
-        "hard = terciles of those by difficulty; the showcase scene of a bucket is its middle "
-        f"frame. {lid['scenes_computed']} scenes computed in this run, the rest read from the "
-        "cache.",
+        f"{rule}; easy / medium / hard = terciles of those by difficulty; the showcase scene of "
+        f"a bucket is its middle frame. {lid['scenes_computed']} scenes computed in this run, "
+        "the rest read from the cache.",
         "",
         "| bucket | scenes | difficulty range | showcase |",
         "|---|---:|---|---|",
@@ -358,7 +409,8 @@ def _trust_md(doc: Mapping) -> list[str]:
     if lam["means"]:
         n = len(lam["scenes"])
         lines += [
-            f"Search on {n} training scenes (the same quantile rule on sequences 00-09), "
+            f"Search on {n} training scenes (the same quantile rule on sequences "
+            f"{_lambda_sequences(doc)}), "
             f"{s['train_trials']} trials per start mode: mean over scenes of the path steps over "
             "trials reached under every candidate.",
             "",
@@ -411,7 +463,8 @@ def _timing_md(doc: Mapping) -> list[str]:
     if not doc.get("quick"):
         lines += ["", f"Target: a full run under an hour on this machine: "
                   f"{_met(t['total'] < 3600)} ({t['total'] / 60:.1f} min, "
-                  f"{s['jobs']} worker processes)."]
+                  + (f"{doc['backend']})." if "backend" in doc
+                     else f"{s['jobs']} worker processes).")]
     return lines
 
 

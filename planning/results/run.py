@@ -10,6 +10,7 @@ Output folder (``--out``)::
     img/reproduction_fig5.png       the method's Figure 5 (one trial's drives, 3 scenes)
     inpainting_lidar.json           inpainting scores (cached)
     lambda_search.json              the trust cost model search (cached)
+    lambda_scenes/XX_NNNNNN.json    one training scene of that search (cached)
     scenes/lidar/XX_NNNNNN.json     one scene's trials and per-trial records (cached)
     cache/inpaint/VERSION/KIND/XX/NNNNNN.npz    the network's output per frame (cached)
     stereo_pairs/XX/NNNNNN.npz      stereo BEV pairs (--sk-root; cached)
@@ -17,21 +18,30 @@ Output folder (``--out``)::
 
 Every cached file records a key of the settings it depends on and is recomputed when the key
 differs, so a rerun with the same settings skips finished work and a changed setting redoes
-exactly what it touches. Scenes run in worker processes (``jobs``); each scene is deterministic
-by itself, so the results do not depend on ``jobs``.
+exactly what it touches.
+
+The test set is one or more held-out sequences (``test_sequences``, default 10: with several,
+held-out worlds); the scenes are shared out between them (``scenes.select_per_sequence``) and
+the bootstrap intervals run over the scenes of all of them together. The trust cost model is
+chosen on ``lambda_sequences`` (default 00-09), which must not overlap the test sequences.
+
+Scenes (planning and lambda search) are the shards of ``perception.parallel``: serial,
+``jobs`` processes or Ray tasks (``ray``), one scene each; a shard writes its scene's file
+(so on a Ray cluster ``out`` must be on a file system every node sees) and a finished scene
+is read back instead of run. Each scene is deterministic by itself (its trials are seeded by
+its sequence and frame), so the results do not depend on the backend or the number of
+workers.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
 import os
 import platform
 import shutil
 import time
-from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -43,6 +53,7 @@ from perception.atomic import atomic_save_npz, atomic_write_json, atomic_write_t
 from perception.inpainting.data import load_pair
 from perception.inpainting.evaluate import default_fills, evaluate_pairs
 from perception.inpainting.infer import DEFAULT_WEIGHTS, Inpainter
+from perception.parallel import Backend, Shard, backend_for, run_shards, session
 from planning.belief import CostKind, TrustConfig
 from planning.evaluate import summarize
 from planning.grid import UnknownPolicy, downsample_occupied, obstacle_grid
@@ -53,6 +64,7 @@ from planning.results.scenes import (
     Frame,
     assign_buckets,
     load_frames,
+    select_per_sequence,
     select_scenes,
     showcase,
 )
@@ -88,10 +100,13 @@ class ReproConfig:
 
     data: Path
     out: Path
+    test_sequences: tuple[str, ...] = (TEST_SEQUENCE,)  # held-out sequences (worlds)
+    lambda_sequences: tuple[str, ...] = TRAIN_SEQUENCES  # where the trust cost model is chosen
     weights: Path = DEFAULT_WEIGHTS
     docs: Path | None = None  # Markdown file whose "## Reproduction" section is replaced
     sk_root: Path | None = None  # SemanticKITTI root, for the stereo study
-    jobs: int = 1
+    jobs: int | None = 1  # workers (None: 1, or with ``ray`` every core / the whole cluster)
+    ray: str | None = None  # perception.parallel: None (no Ray), "local" or a cluster address
     seed: int = 0
     scenes: int = 30
     trials: int = 50
@@ -123,8 +138,19 @@ class ReproConfig:
     def __post_init__(self) -> None:
         for name in ("jobs", "scenes", "trials", "train_scenes", "train_trials", "plan_factor",
                      "boot"):
+            if getattr(self, name) is None and name == "jobs":
+                continue
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("test_sequences", "lambda_sequences"):
+            seqs = getattr(self, name)
+            if not seqs or any(not (len(q) == 2 and q.isdigit()) for q in seqs):
+                raise ValueError(f"{name} must be two-digit sequence names, got {seqs!r}")
+        shared = sorted(set(self.test_sequences) & set(self.lambda_sequences))
+        if shared:
+            raise ValueError(
+                f"--test-sequences and --lambda-sequences share {', '.join(shared)}: the "
+                "lambda search must not see the test worlds")
         if self.eval_pairs < 0:
             raise ValueError(f"eval_pairs must be >= 0, got {self.eval_pairs}")
         if not self.lambdas and self.lam is None:
@@ -144,6 +170,10 @@ class ReproConfig:
         if self.stereo_labels not in ("segmenter", "oracle"):
             raise ValueError(
                 f"stereo labels must be 'segmenter' or 'oracle', got {self.stereo_labels!r}")
+
+    def backend(self) -> Backend:
+        """Where the scenes run (``perception.parallel.backend_for(jobs, ray)``)."""
+        return backend_for(self.jobs, self.ray)
 
     def candidates(self) -> tuple[TrustConfig, ...]:
         """The trust cost models searched on training scenes (or the one fixed by ``lam``)."""
@@ -215,37 +245,32 @@ class InpaintCache:
         return res.classes, res.obstacle_prob, dt
 
 
-def _pool_map(
-    fn: Callable[[Any], dict],
-    jobs: Iterable[tuple[str, Callable[[], Any]]],
-    n_jobs: int,
-    total: int,
-    desc: str,
-    progress: bool,
-) -> Iterator[tuple[str, dict]]:
-    """Yield (key, fn(make())) for each (key, make) as results arrive; ``make`` runs in this
-    process (inference), ``fn`` in one of ``n_jobs`` spawned workers (inline when 1)."""
-    bar = tqdm(total=total, desc=desc, unit="scene", disable=not progress)
-    with bar:
-        if n_jobs == 1:
-            for key, make in jobs:
-                yield key, fn(make())
-                bar.update()
-            return
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=n_jobs, mp_context=ctx) as pool:
-            pending: dict[Future, str] = {}
-            for key, make in jobs:
-                pending[pool.submit(fn, make())] = key
-                # Keep at most 2 jobs per worker queued: the inputs stay small in memory.
-                while len(pending) >= 2 * n_jobs:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in done:
-                        yield pending.pop(f), f.result()
-                        bar.update()
-            for f in list(pending):
-                yield pending.pop(f), f.result()
-                bar.update()
+def _scene_shard(
+    job: SceneJob, dest: str, header: dict, progress: Callable[[int], None]
+) -> dict:
+    """One planning scene as a shard: simulate it, write ``dest`` (header + records)."""
+    full = {**header, **run_scene(job)}
+    atomic_write_json(Path(dest), full)
+    progress(1)
+    return full
+
+
+def _lambda_shard(
+    job: LambdaJob, dest: str, key: str, progress: Callable[[int], None]
+) -> dict:
+    """One training scene of the lambda search as a shard: its scores, written to ``dest``."""
+    result = run_lambda_scene(job)
+    atomic_write_json(Path(dest), {"key": key, "scene": job.key, "result": result})
+    progress(1)
+    return result
+
+
+def _run_scenes(
+    shards: Sequence[Shard], backend: Backend, desc: str, progress: bool
+) -> list[dict]:
+    """Run scene shards on ``backend`` under one tqdm bar -> their results in order."""
+    with tqdm(total=len(shards), desc=desc, unit="scene", disable=not progress) as bar:
+        return run_shards(shards, backend, progress=bar.update)
 
 
 def _evenly(files: list[Path], n: int) -> list[Path]:
@@ -311,7 +336,7 @@ def _plan_gt(path: Path, truth: str = "world") -> tuple[np.ndarray, str]:
 
 
 def _lambda_search(
-    cfg: ReproConfig, train: list[Frame], cache: InpaintCache
+    cfg: ReproConfig, train: list[Frame], cache: InpaintCache, backend: Backend
 ) -> dict:
     """Choose the trust cost model (kind and lambda) on training scenes (cached in
     OUT/lambda_search.json)."""
@@ -322,7 +347,8 @@ def _lambda_search(
     chosen = select_scenes(train, cfg.train_scenes)
     if not chosen:
         raise ValueError(
-            f"{cfg.data}: no training pairs (sequences 00-09) to choose lambda on; "
+            f"{cfg.data}: no training pairs (sequences "
+            f"{report.format_sequences(cfg.lambda_sequences)}) to choose lambda on; "
             "pass --lambda to fix it"
         )
     key = _key({"v": 2, "weights": cache.inpainter.version, "cands": [trust_label(t) for t in
@@ -335,20 +361,26 @@ def _lambda_search(
     if old and old.get("key") == key:
         return old["result"]
 
-    def make(f: Frame) -> Callable[[], LambdaJob]:
-        def build() -> LambdaJob:
-            inp, mask, _ = load_pair(f.path, "voxel")
-            gt_classes, _ = _plan_gt(f.path, cfg.planning_truth)
-            done, prob, _ = cache.get("lidar", f, inp, mask)
-            gt = downsample_occupied(obstacle_grid(gt_classes, UnknownPolicy.FREE),
-                                     cfg.plan_factor)
-            return LambdaJob(f.key, inp, done, prob, gt, cands, cfg.plan_factor,
-                             cfg.train_trials, scene_seed(cfg.seed, f.sequence, f.frame),
-                             cfg.sigma, cfg.sim)
-        return build
+    def job(f: Frame) -> LambdaJob:
+        inp, mask, _ = load_pair(f.path, "voxel")
+        gt_classes, _ = _plan_gt(f.path, cfg.planning_truth)
+        done, prob, _ = cache.get("lidar", f, inp, mask)
+        gt = downsample_occupied(obstacle_grid(gt_classes, UnknownPolicy.FREE), cfg.plan_factor)
+        return LambdaJob(f.key, inp, done, prob, gt, cands, cfg.plan_factor, cfg.train_trials,
+                         scene_seed(cfg.seed, f.sequence, f.frame), cfg.sigma, cfg.sim)
 
-    per_scene = dict(_pool_map(run_lambda_scene, ((f.key, make(f)) for f in chosen), cfg.jobs,
-                               len(chosen), "lambda search", cfg.progress))
+    folder = cfg.out / "lambda_scenes"
+    per_scene: dict[str, dict] = {}
+    todo: list[Frame] = []
+    for f in chosen:  # a scene finished by an interrupted search is read back
+        done_doc = _read_json(folder / f"{f.key}.json")
+        if done_doc and done_doc.get("key") == key and "result" in done_doc:
+            per_scene[f.key] = done_doc["result"]
+        else:
+            todo.append(f)
+    shards = [Shard(_lambda_shard, (job(f), str(folder / f"{f.key}.json"), key)) for f in todo]
+    results = _run_scenes(shards, backend, "lambda search", cfg.progress)
+    per_scene.update({f.key: r for f, r in zip(todo, results, strict=True)})
     scores = [dict(per_scene[f.key]["scores"].items()) for f in chosen]
     best, means = choose_lambda(scores)
     result = {
@@ -362,7 +394,8 @@ def _lambda_search(
 
 
 def _planning(
-    cfg: ReproConfig, kind: str, selected: list[Frame], cache: InpaintCache, lam: str
+    cfg: ReproConfig, kind: str, selected: list[Frame], cache: InpaintCache, lam: str,
+    backend: Backend,
 ) -> tuple[dict[str, dict], int]:
     """Run (or load) every selected scene's study -> ({frame key: scene document}, number of
     scenes computed in this run). ``lam``: the chosen trust cost model's label."""
@@ -382,25 +415,22 @@ def _planning(
             docs[f.key] = old
         else:
             todo.append(f)
-    meta: dict[str, dict] = {}
 
-    def make(f: Frame) -> Callable[[], SceneJob]:
-        def build() -> SceneJob:
-            inp, mask, _ = load_pair(f.path, "voxel")
-            gt_classes, src = _plan_gt(f.path, cfg.planning_truth)
-            done, p, _ = cache.get(kind, f, inp, mask)
-            maps = build_maps(inp, mask, done, p, gt_classes, prob, cfg.plan_factor)
-            meta[f.key] = {"gt_source": src, "digest": _digest(inp, mask)}
-            return SceneJob(f.key, maps, cfg.trials, scene_seed(cfg.seed, f.sequence, f.frame),
-                            cfg.sigma, cfg.sim)
-        return build
+    def shard(f: Frame) -> Shard:
+        inp, mask, _ = load_pair(f.path, "voxel")
+        gt_classes, src = _plan_gt(f.path, cfg.planning_truth)
+        done, p, _ = cache.get(kind, f, inp, mask)
+        maps = build_maps(inp, mask, done, p, gt_classes, prob, cfg.plan_factor)
+        header = {"key": key, "gt_source": src, "digest": _digest(inp, mask),
+                  "frame": f.to_dict()}
+        job = SceneJob(f.key, maps, cfg.trials, scene_seed(cfg.seed, f.sequence, f.frame),
+                       cfg.sigma, cfg.sim)
+        return Shard(_scene_shard, (job, str(folder / f"{f.key}.json"), header))
 
-    by_key = {f.key: f for f in todo}
-    for k, doc in _pool_map(run_scene, ((f.key, make(f)) for f in todo), cfg.jobs, len(todo),
-                            f"planning ({kind})", cfg.progress):
-        full = {"key": key, **meta[k], "frame": by_key[k].to_dict(), **doc}
-        atomic_write_json(folder / f"{k}.json", full)
-        docs[k] = full
+    shards = [shard(f) for f in todo]
+    for f, full in zip(todo, _run_scenes(shards, backend, f"planning ({kind})", cfg.progress),
+                       strict=True):
+        docs[f.key] = full
     return {f.key: docs[f.key] for f in selected}, len(todo)
 
 
@@ -432,7 +462,16 @@ def _aggregates(cfg: ReproConfig, docs: dict[str, dict], buckets: dict[str, str]
     targets = check_targets({m: overall[m] for m in MODES},
                             {b: {m: a[m] for m in MODES} for b, a in per_bucket.items()},
                             OURS, BASELINE, Targets.for_truth(cfg.planning_truth))
-    return {"overall": overall, "buckets": per_bucket, "targets": targets}
+    out = {"overall": overall, "buckets": per_bucket, "targets": targets}
+    seqs = sorted({_sequence_of(k) for k in keys})
+    if len(seqs) > 1:  # one block per test world (the overall intervals pool them all)
+        out["sequences"] = {q: agg([k for k in keys if _sequence_of(k) == q]) for q in seqs}
+    return out
+
+
+def _sequence_of(key: str) -> str:
+    """The sequence of a scene key ``XX_NNNNNN``."""
+    return key.partition("_")[0]
 
 
 def _planning_doc(
@@ -453,7 +492,7 @@ def _planning_doc(
 
 def _stereo_study(
     cfg: ReproConfig, test: list[Frame], selected: list[Frame], buckets: dict[str, str],
-    cache: InpaintCache, lam: str,
+    cache: InpaintCache, lam: str, backend: Backend,
 ) -> tuple[dict, dict | None, dict | None, dict[str, Frame]]:
     """-> (stereo status, inpainting scores, planning document, stereo frames by key); the
     last three empty when stereo does not run. Planning uses the frames the lidar study chose
@@ -468,7 +507,8 @@ def _stereo_study(
     reason = stereo_unavailable(src)
     if reason is not None or src is None:
         return {"available": False, "reason": reason}, None, None, {}
-    frames, skipped = build_stereo_pairs(src, test, cfg.out / "stereo_pairs", cfg.progress)
+    frames, skipped = build_stereo_pairs(src, test, cfg.out / "stereo_pairs", cfg.progress,
+                                         backend=backend)
     if not frames:
         first = skipped[0] if skipped else "none"
         return ({"available": False, "reason": f"not available: no test frame has a stereo "
@@ -476,7 +516,7 @@ def _stereo_study(
     scores = _inpainting_scores(cfg, frames, cache, "stereo")
     by_key = {f.key: f for f in frames}
     chosen = [by_key[f.key] for f in selected if f.key in by_key]
-    docs, computed = _planning(cfg, "stereo", chosen, cache, lam)
+    docs, computed = _planning(cfg, "stereo", chosen, cache, lam, backend)
     plan = _planning_doc(chosen, buckets, docs, computed, _aggregates(cfg, docs, buckets))
     plan["showcase"] = {b: f.key for b, f in showcase(selected).items() if f.key in by_key}
     status = {
@@ -543,15 +583,45 @@ def reproduce(cfg: ReproConfig) -> dict:
             f"--weights {weights}: inpainting weights not found (train with 'imagine train' "
             "and pass RUN_DIR/inpaint.pt)"
         )
-    test = load_frames(cfg.data, [TEST_SEQUENCE])
-    if not test:
-        raise ValueError(f"--data {cfg.data}: no pairs of the test sequence {TEST_SEQUENCE} "
-                         f"({cfg.data}/{TEST_SEQUENCE}/*.npz)")
-    train = load_frames(cfg.data, list(TRAIN_SEQUENCES))
+    test = load_frames(cfg.data, list(cfg.test_sequences))
+    have = {f.sequence for f in test}
+    for q in cfg.test_sequences:
+        if q not in have:
+            raise ValueError(f"--data {cfg.data}: no pairs of the test sequence {q} "
+                             f"({cfg.data}/{q}/*.npz)")
+    train = load_frames(cfg.data, list(cfg.lambda_sequences))
+    backend = cfg.backend()
     out.mkdir(parents=True, exist_ok=True)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
     atomic_write_json(out / "settings.json", settings)
 
+    with session(backend):  # one Ray (when --ray) for every stage
+        doc = _study(cfg, test, train, backend, settings, timing)
+    doc["timing_s"]["total"] = round(time.perf_counter() - t_start, 2)
+    atomic_write_json(out / "results.json", doc)
+    text = report.section_markdown(doc, "img")
+    atomic_write_text(out / "reproduction.md", text)
+    if cfg.docs is not None:
+        docs_img = Path(cfg.docs).parent / "img"
+        for name in (report.FIG4, report.FIG5):
+            if name not in doc["figures"].values():
+                continue
+            docs_img.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(out / "img" / name, docs_img / f".{name}.tmp")
+            os.replace(docs_img / f".{name}.tmp", docs_img / name)
+        report.update_section(Path(cfg.docs), report.HEADING, text)
+    return doc
+
+
+def _study(
+    cfg: ReproConfig, test: list[Frame], train: list[Frame], backend: Backend, settings: dict,
+    timing: dict[str, float],
+) -> dict:
+    """Every stage of ``reproduce`` after its checks -> the results document (its total time
+    filled in by the caller)."""
+    t_start = time.perf_counter()
+    out = cfg.out
+    weights = Path(cfg.weights)
     t0 = time.perf_counter()
     inpainter = Inpainter.load(weights)
     cache = InpaintCache(inpainter, out / "cache" / "inpaint")
@@ -562,14 +632,14 @@ def reproduce(cfg: ReproConfig) -> dict:
     timing["inpainting scores"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    lam_doc = _lambda_search(cfg, train, cache)
+    lam_doc = _lambda_search(cfg, train, cache, backend)
     lam = str(lam_doc["chosen"])
     timing["lambda search"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    selected = select_scenes(test, cfg.scenes)
+    selected = select_per_sequence(test, cfg.scenes)
     buckets = assign_buckets(selected)
-    docs, computed = _planning(cfg, "lidar", selected, cache, lam)
+    docs, computed = _planning(cfg, "lidar", selected, cache, lam, backend)
     timing["planning study"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -578,7 +648,7 @@ def reproduce(cfg: ReproConfig) -> dict:
 
     t0 = time.perf_counter()
     stereo_status, stereo_scores, stereo_plan, stereo_frames = _stereo_study(
-        cfg, test, selected, buckets, cache, lam)
+        cfg, test, selected, buckets, cache, lam, backend)
     timing["stereo study"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -587,6 +657,7 @@ def reproduce(cfg: ReproConfig) -> dict:
     timing["figures"] = time.perf_counter() - t0
     timing["network inference (within the stages above)"] = cache.seconds
     timing["total"] = time.perf_counter() - t_start
+    per_seq = {q: sum(f.sequence == q for f in test) for q in cfg.test_sequences}
 
     gt_sources = sorted({d["gt_source"] for d in docs.values()})
     doc: dict[str, Any] = {
@@ -597,8 +668,19 @@ def reproduce(cfg: ReproConfig) -> dict:
         "settings": settings,
         "weights": {"path": str(weights), "version": inpainter.version,
                     "pool_factor": inpainter.pool_factor},
-        "test": {"sequence": TEST_SEQUENCE, "pairs": len(test), "train_pairs": len(train),
-                 "planning_gt": gt_sources},
+        "backend": backend.describe(),
+        "test": {
+            # "sequence": the one string older readers of results.json know
+            "sequence": ",".join(cfg.test_sequences),
+            "sequences": list(cfg.test_sequences),
+            "pairs": len(test),
+            "pairs_per_sequence": per_seq,
+            "scenes_per_sequence": {q: sum(f.sequence == q for f in selected)
+                                    for q in cfg.test_sequences},
+            "train_pairs": len(train),
+            "lambda_sequences": list(cfg.lambda_sequences),
+            "planning_gt": gt_sources,
+        },
         "planning_grid": {"shape": next(iter(docs.values()))["shape"],
                           "cell_m": _cell_m(test[0].path) * cfg.plan_factor,
                           "factor": cfg.plan_factor},
@@ -613,18 +695,6 @@ def reproduce(cfg: ReproConfig) -> dict:
     if stereo_scores is not None and stereo_plan is not None:
         doc["inpainting"]["stereo"] = stereo_scores
         doc["planning"]["stereo"] = stereo_plan
-    atomic_write_json(out / "results.json", doc)
-    text = report.section_markdown(doc, "img")
-    atomic_write_text(out / "reproduction.md", text)
-    if cfg.docs is not None:
-        docs_img = Path(cfg.docs).parent / "img"
-        for name in (report.FIG4, report.FIG5):
-            if name not in figures.values():
-                continue
-            docs_img.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(img_dir / name, docs_img / f".{name}.tmp")
-            os.replace(docs_img / f".{name}.tmp", docs_img / name)
-        report.update_section(Path(cfg.docs), report.HEADING, text)
     return doc
 
 

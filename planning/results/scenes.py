@@ -6,6 +6,11 @@ frames by difficulty (ties: sequence, frame) and takes ``n`` evenly spaced quant
 ``round(linspace(0, N - 1, n))``), so it spans easy to hard whatever ``N`` is. The chosen frames
 fall into easy / medium / hard terciles by difficulty rank (``numpy.array_split`` of the
 sorted list into three); the showcase scene of a bucket is its middle frame.
+
+With several test sequences (held-out worlds) ``select_per_sequence`` shares the ``n`` scenes
+out evenly between them (a sequence with fewer frames than its share gives the rest to the
+others) and applies the quantile rule within each, so every world spans easy to hard; the
+buckets are then terciles of the pooled selection.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ __all__ = [
     "difficulty",
     "load_frames",
     "select_scenes",
+    "scene_quotas",
+    "select_per_sequence",
     "assign_buckets",
     "showcase",
 ]
@@ -86,6 +93,35 @@ def select_scenes(frames: Sequence[Frame], n: int) -> list[Frame]:
         return []
     idx = np.unique(np.round(np.linspace(0, len(ordered) - 1, min(n, len(ordered)))).astype(int))
     return [ordered[i] for i in idx]
+
+
+def scene_quotas(available: dict[str, int], n: int) -> dict[str, int]:
+    """Scenes per sequence: ``n`` shared out as evenly as the frames ``available`` per
+    sequence allow (the earlier sequences take the remainder), all of a sequence's frames when
+    it has fewer than its share. Sums to ``min(n, sum(available))``."""
+    if n < 1:
+        raise ValueError(f"number of scenes must be >= 1, got {n}")
+    quota = dict.fromkeys(available, 0)
+    left = min(n, sum(available.values()))
+    while left:
+        open_ = [s for s in sorted(available) if quota[s] < available[s]]
+        share, extra = divmod(left, len(open_))
+        for i, s in enumerate(open_):
+            add = min(share + (i < extra), available[s] - quota[s])
+            quota[s] += add
+            left -= add
+    return quota
+
+
+def select_per_sequence(frames: Sequence[Frame], n: int) -> list[Frame]:
+    """``select_scenes`` within each sequence on its ``scene_quotas`` share of ``n``, pooled
+    and sorted easiest first (one sequence: exactly ``select_scenes(frames, n)``)."""
+    by_seq: dict[str, list[Frame]] = {}
+    for f in frames:
+        by_seq.setdefault(f.sequence, []).append(f)
+    quotas = scene_quotas({s: len(fs) for s, fs in by_seq.items()}, n)
+    chosen = [f for s, fs in by_seq.items() if quotas[s] for f in select_scenes(fs, quotas[s])]
+    return _sorted(chosen)
 
 
 def assign_buckets(frames: Sequence[Frame]) -> dict[str, str]:

@@ -9,12 +9,18 @@ them unchanged. Labels come from the default segmenter (``weights/segmenter.pt``
 given) or, with ``labels="oracle"``, from the data set's ``semantic_2`` ground truth (an upper
 bound on what segmentation can give). A file is rebuilt when its source key (label source and
 segmenter version) changes.
+
+The frames are built in shards of one sequence each (``perception.parallel``: serial, a
+process pool or Ray tasks, ``backend``); a shard skips the files already built from the same
+source and loads the segmenter only when it has something to build. The files do not depend
+on the backend (each is a function of its frame and the source).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -26,6 +32,7 @@ from perception.atomic import atomic_save_npz
 from perception.bev import BevConfig
 from perception.grid import DEFAULT_GRID, GridSpec
 from perception.inpainting.data import pair_meta
+from perception.parallel import Backend, Shard, run_shards
 from planning.results.scenes import Frame, difficulty
 
 __all__ = ["StereoSource", "stereo_unavailable", "build_stereo_pairs"]
@@ -72,10 +79,33 @@ def _file_version(path: Path) -> str:
 
 
 def build_stereo_pairs(
-    src: StereoSource, frames: list[Frame], out_dir: Path, progress: bool = True
+    src: StereoSource, frames: list[Frame], out_dir: Path, progress: bool = True,
+    backend: Backend | None = None,
 ) -> tuple[list[Frame], list[str]]:
     """Stereo pair files for ``frames`` (lidar pairs) under ``out_dir`` -> (stereo frames, with
-    their own difficulty, in the order given; frames skipped for want of images, as lines)."""
+    their own difficulty, in the order given; frames skipped for want of images, as lines).
+    ``backend`` (default serial) runs one shard per sequence."""
+    by_seq: dict[str, list[int]] = {}
+    for i, f in enumerate(frames):
+        by_seq.setdefault(f.sequence, []).append(i)
+    shards = [Shard(_stereo_shard, (src, tuple(frames[i] for i in idx), Path(out_dir)))
+              for idx in by_seq.values()]  # fmt: skip
+    with tqdm(total=len(frames), desc="stereo BEV", unit="frame", disable=not progress) as bar:
+        parts = run_shards(shards, backend or Backend(), progress=bar.update)
+    results: list[tuple[Frame | None, str | None]] = [(None, None)] * len(frames)
+    for idx, part in zip(by_seq.values(), parts, strict=True):
+        for i, r in zip(idx, part, strict=True):
+            results[i] = r
+    out = [f for f, _ in results if f is not None]
+    skipped = [line for _, line in results if line is not None]
+    return out, skipped
+
+
+def _stereo_shard(
+    src: StereoSource, frames: tuple[Frame, ...], out_dir: Path, progress: Callable[[int], None]
+) -> list[tuple[Frame | None, str | None]]:
+    """One shard of ``build_stereo_pairs``: per frame (its stereo frame, None) or (None, why
+    it was skipped), ``progress(1)`` after each."""
     from perception.geometry import GeometryConfig
     from perception.io import Sequence, read_image
     from perception.pipeline import LabelSource, stereo_to_bev
@@ -94,26 +124,24 @@ def build_stereo_pairs(
         raise ValueError(f"stereo labels must be 'segmenter' or 'oracle', got {src.labels!r}")
     if src.geometry:
         source_key += "+geometry"
-    out: list[Frame] = []
-    skipped: list[str] = []
     sequences: dict[str, Sequence] = {}
-    for f in tqdm(frames, desc="stereo BEV", unit="frame", disable=not progress):
+
+    def one(f: Frame) -> tuple[Frame | None, str | None]:
+        nonlocal labeller
         dest = Path(out_dir) / f.sequence / f"{f.frame}.npz"
         if dest.is_file():
             try:
                 with np.load(dest, allow_pickle=False) as z:
                     if str(z["source_key"]) == source_key:
-                        out.append(Frame(dest, f.sequence, f.frame,
-                                         difficulty(z["input"], z["mask"])))
-                        continue
+                        return Frame(dest, f.sequence, f.frame,
+                                     difficulty(z["input"], z["mask"])), None
             except (KeyError, ValueError, OSError):
                 pass  # rebuild below
         if f.sequence not in sequences:
             try:
                 sequences[f.sequence] = Sequence(src.sk_root, f.sequence)
             except (FileNotFoundError, ValueError) as exc:
-                skipped.append(f"{f.key}: {exc}")
-                continue
+                return None, f"{f.key}: {exc}"
         seq = sequences[f.sequence]
         i = int(f.frame)
         left_p, right_p = seq.image_path(i, 2), seq.image_path(i, 3)
@@ -121,8 +149,7 @@ def build_stereo_pairs(
         need = [left_p, right_p] + ([sem_p] if src.labels == "oracle" else [])
         missing = [p for p in need if not p.is_file()]
         if missing:
-            skipped.append(f"{f.key}: {missing[0]} missing")
-            continue
+            return None, f"{f.key}: {missing[0]} missing"
         left, right = read_image(left_p), read_image(right_p)
         labels: LabelSource
         if src.labels == "oracle":
@@ -145,5 +172,10 @@ def build_stereo_pairs(
         atomic_save_npz(dest, input=bev.classes.astype(np.uint8), mask=bev.mask.astype(bool),
                         meta=np.array(json.dumps(meta, sort_keys=True)),
                         source_key=np.array(source_key), **arrays)
-        out.append(Frame(dest, f.sequence, f.frame, difficulty(bev.classes, bev.mask)))
-    return out, skipped
+        return Frame(dest, f.sequence, f.frame, difficulty(bev.classes, bev.mask)), None
+
+    out: list[tuple[Frame | None, str | None]] = []
+    for f in frames:
+        out.append(one(f))
+        progress(1)
+    return out
