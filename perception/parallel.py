@@ -182,11 +182,17 @@ def session(backend: Backend) -> Iterator[None]:
 # -- process pool --------------------------------------------------------------------------
 
 
-def _exit_with_parent(parent: int, poll_s: float = 1.0) -> None:
-    """Pool-worker initializer: end this worker once its parent process is gone. A killed
-    ``imagine synth`` would otherwise leave its workers finishing their shards into the
-    output folder, behind the back of the next run."""
+_PROGRESS_QUEUE: Any = None  # set in each pool worker by _init_worker
+
+
+def _init_worker(parent: int, progress_queue: Any, poll_s: float = 1.0) -> None:
+    """Pool-worker initializer: keep the progress queue, and end this worker once its parent
+    process is gone. A killed ``imagine synth`` would otherwise leave its workers finishing
+    their shards into the output folder, behind the back of the next run."""
     import threading
+
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = progress_queue
 
     def watch() -> None:
         while True:
@@ -197,21 +203,20 @@ def _exit_with_parent(parent: int, poll_s: float = 1.0) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
-def _pool_call(fn: Callable[..., Any], args: tuple[Any, ...], q: Any) -> Any:
-    return fn(*args, progress=q.put)
+def _pool_call(fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
+    return fn(*args, progress=_PROGRESS_QUEUE.put)
 
 
 def _run_processes(
     shards: Sequence[Shard], workers: int, report: Progress, start_method: str | None
 ) -> list[Any]:
     ctx = mp.get_context(start_method)
-    with (
-        ctx.Manager() as manager,
-        ProcessPoolExecutor(max_workers=min(workers, len(shards)), mp_context=ctx,
-                            initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool,
-    ):
-        q = manager.Queue()
-        futures: list[Future[Any]] = [pool.submit(_pool_call, s.fn, s.args, q) for s in shards]
+    # A plain queue handed to the workers at their start (no manager process, which would
+    # outlive a killed parent).
+    q = ctx.Queue()
+    with ProcessPoolExecutor(max_workers=min(workers, len(shards)), mp_context=ctx,
+                             initializer=_init_worker, initargs=(os.getpid(), q)) as pool:  # fmt: skip
+        futures: list[Future[Any]] = [pool.submit(_pool_call, s.fn, s.args) for s in shards]
         pending: set[Future[Any]] = set(futures)
         while pending:
             done, pending = wait(pending, timeout=0.2, return_when=FIRST_EXCEPTION)
@@ -221,8 +226,10 @@ def _run_processes(
                 for fu in pending:
                     fu.cancel()
                 raise errors[0]
-        _drain(q, report)
-        return [fu.result() for fu in futures]
+    # The workers have exited, so everything they put is in the queue's pipe.
+    _drain(q, report)
+    q.close()
+    return [fu.result() for fu in futures]
 
 
 def _drain(q: Any, report: Progress) -> None:
