@@ -5,7 +5,8 @@ drive) casts the lidar turn and both camera views' pixel rays once with Embree a
 settled, and casts them again on the same mesh with its triangles reversed (another BVH).
 Prints the table build time, the cast time with and without settling (median CPU seconds per
 frame, one ray-caster thread), the share of rays on flagged triangles, and the rays whose
-label (class, instance, albedo) differs between the two BVHs, raw and settled.
+label (class, instance, albedo), normal or hit distance differs between the two BVHs, raw and
+settled.
 
     nice -n 10 .venv/bin/python bench/coplanar_ties.py --sequence 10 --preset suburb --frames 12
 """
@@ -94,13 +95,17 @@ def main() -> None:
             r["raw"].append(t_raw)
             r["settled"].append(t_set)
             r["flag"].append(float(a.ties.flagged[raw_a[1][hit]].mean()))
-            r["d_raw"].append(float((label(raw_a[1], None) != label(raw_b[1], rev)).sum()))
-            r["d"].append(float((label(set_a[1], None) != label(set_b[1], rev)).sum()))
+            def differ(x: tuple, y: tuple) -> float:
+                lab = label(x[1], None) != label(y[1], rev)
+                return float((lab | (x[2] != y[2]).any(axis=1) | (x[0] != y[0])).sum())
+
+            r["d_raw"].append(differ(raw_a, raw_b))
+            r["d"].append(differ(set_a, set_b))
     n_flag = int(a.ties.flagged.sum())
     print(f"world {args.preset} sequence {args.sequence}: {len(m.triangles)} triangles, "
           f"{n_flag} with coplanar neighbours of other attributes; tie table built in "
           f"{build_s:.2f} CPU-s (with the scene)")  # fmt: skip
-    print("| rays | Embree alone (s) | settled (s) | rays on flagged triangles | labels differing "
+    print("| rays | Embree alone (s) | settled (s) | rays on flagged triangles | rays differing "
           "between 2 BVHs, raw | settled |")
     print("|---|---:|---:|---:|---:|---:|")
     for kind, r in rows.items():

@@ -19,6 +19,15 @@ attribute of all triangles there: the same answer whichever of them Embree retur
 axis-aligned triangles get the plane's exact unit normal (Embree's is 1 or 1 - 2^-24 by
 triangle). Attribute ids must not depend on the order of the triangles (e.g. the rank of a
 triangle's (class, instance, albedo) among the distinct ones).
+
+Edges are the other place where two triangles give one hit distance, in any plane: a ray
+through the edge two triangles share (or the vertex several share) meets all of them there.
+A hit within ``eps`` of an edge of its triangle takes, among the triangles sharing a vertex
+with it (by coordinates) whose grown triangle holds the hit point, the one first in an order
+that does not depend on the triangle order (attributes, then geometry), with its own unit
+normal. Ties inside a triangle where a non-axis-aligned coplanar or crossing triangle meets
+it are not settled (not seen in the worlds: 0 of 2.6 M lidar rays, 1 in 1.9 M camera rays
+before the edges were).
 """
 
 from __future__ import annotations
@@ -78,6 +87,35 @@ def _candidate_pairs(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.nda
     return np.minimum(i, j), np.maximum(i, j)
 
 
+def _vertex_neighbours(v: np.ndarray, n_tri: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR (indptr (T + 1,), neighbours) of the triangles sharing a vertex position with each
+    triangle (``v`` (T, 3, 3) corners; positions compared exactly)."""
+    bits = np.ascontiguousarray(v.reshape(-1, 3), dtype=np.float32).view(np.uint32)
+    bits = bits.astype(np.int64)
+    bits[(bits & 0x7FFFFFFF) == 0] = 0  # -0.0 is 0.0
+    order = np.lexsort((bits[:, 2], bits[:, 1], bits[:, 0]))
+    b_s = bits[order]
+    new = np.ones(len(order), dtype=bool)
+    new[1:] = (b_s[1:] != b_s[:-1]).any(axis=1)
+    vid_s = np.cumsum(new) - 1
+    tri_s = order // 3
+    end = np.searchsorted(vid_s, vid_s, side="right")
+    start = np.arange(len(vid_s)) + 1
+    counts = np.maximum(end - start, 0)
+    a = np.repeat(np.arange(len(vid_s)), counts)
+    b = np.repeat(start, counts) + np.arange(counts.sum()) - np.repeat(
+        np.cumsum(counts) - counts, counts)  # fmt: skip
+    i, j = tri_s[a], tri_s[b]
+    keep = i != j
+    src = np.concatenate([i[keep], j[keep]])
+    dst = np.concatenate([j[keep], i[keep]])
+    code = np.sort(src * n_tri + dst)  # by triangle, then neighbour
+    code = code[np.r_[True, code[1:] != code[:-1]]]
+    indptr = np.zeros(n_tri + 1, dtype=np.int64)
+    np.add.at(indptr, code // n_tri + 1, 1)
+    return np.cumsum(indptr), code % n_tri
+
+
 @dataclass(frozen=True)
 class CoplanarTies:
     """The coplanar neighbours of the triangles where Embree's hit can depend on its BVH.
@@ -96,6 +134,12 @@ class CoplanarTies:
     neighbours: np.ndarray
     edge_n: np.ndarray
     edge_c: np.ndarray
+    corners: np.ndarray  # (T, 3, 3) float64 vertices
+    unit_normal: np.ndarray  # (T, 3) float32
+    rank: np.ndarray  # (T,) int64: an order of the triangles that ignores their ids
+    by_rank: np.ndarray  # (T,) the triangle of each rank
+    vn_indptr: np.ndarray  # CSR: the triangles sharing a vertex with each triangle
+    vn: np.ndarray
     eps: float = EPS_M
 
     @classmethod
@@ -152,7 +196,15 @@ class CoplanarTies:
         np.add.at(indptr, src + 1, 1)
         flagged = np.zeros(n_tri, dtype=bool)
         flagged[src] = True
-        return cls(flagged, attr, axis, sign, np.cumsum(indptr), dst, edge_n, edge_c, eps)
+        unit = (normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300))
+        rows = np.column_stack([attr, np.sort(v64.reshape(n_tri, 3, 3), axis=1).reshape(n_tri, 9),
+                                unit])  # fmt: skip
+        by_rank = np.lexsort(rows.T[::-1])
+        rank = np.empty(n_tri, dtype=np.int64)
+        rank[by_rank] = np.arange(n_tri)
+        vn_indptr, vn = _vertex_neighbours(v, n_tri)
+        return cls(flagged, attr, axis, sign, np.cumsum(indptr), dst, edge_n, edge_c, v64,
+                   unit.astype(np.float32), rank, by_rank, vn_indptr, vn, eps)  # fmt: skip
 
     @property
     def any(self) -> bool:
@@ -167,6 +219,8 @@ class CoplanarTies:
         of the smallest attribute there (see the module docstring). ``origins`` / ``dirs``
         (N, 3), ``t_hit`` (N,) as cast."""
         hit = np.flatnonzero(prim >= 0)
+        if len(hit):
+            self._settle_edges(origins, dirs, t_hit, hit, prim, normals)
         rays = hit[self.flagged[prim[hit]]]
         if len(rays):
             prim[rays] = self._settle(origins, dirs, t_hit, rays, prim[rays])
@@ -176,6 +230,47 @@ class CoplanarTies:
             n = np.zeros((len(planar), 3), dtype=normals.dtype)
             n[np.arange(len(planar)), self.axis[tri]] = self.normal_sign[tri]
             normals[planar] = n
+
+    def _settle_edges(
+        self, origins: np.ndarray, dirs: np.ndarray, t_hit: np.ndarray, hit: np.ndarray,
+        prim: np.ndarray, normals: np.ndarray,
+    ) -> None:  # fmt: skip
+        """Rays ``hit`` whose point lies within eps of an edge of its triangle: the triangle
+        first by ``rank`` among it and its vertex neighbours holding the point, its normal."""
+        tri = prim[hit]
+        c = self.corners[tri]  # (N, 3, 3)
+        p = origins[hit].astype(np.float64) + dirs[hit].astype(np.float64) * t_hit[hit,
+                                                                                   None]  # fmt: skip
+        e = np.roll(c, -1, axis=1) - c
+        cr = np.cross(e, p[:, None, :] - c)
+        dist2 = np.einsum("nkj,nkj->nk", cr, cr) / np.einsum("nkj,nkj->nk", e, e)
+        near = np.flatnonzero((dist2 <= self.eps**2).any(axis=1))
+        if len(near) == 0:
+            return
+        rays, tri, p = hit[near], tri[near], p[near]
+        deg = self.vn_indptr[tri + 1] - self.vn_indptr[tri]
+        count = deg + 1
+        ray_of = np.repeat(np.arange(len(rays)), count)
+        k = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        pos = np.repeat(self.vn_indptr[tri], count) + k - 1
+        cand = np.where(k == 0, np.repeat(tri, count),
+                        self.vn[np.clip(pos, 0, max(len(self.vn) - 1, 0))])  # fmt: skip
+        inside = self._holds(cand, p[ray_of]) | (k == 0)
+        best = np.full(len(rays), np.iinfo(np.int64).max)
+        np.minimum.at(best, ray_of[inside], self.rank[cand[inside]])
+        chosen = self.by_rank[best]
+        prim[rays] = chosen
+        normals[rays] = self.unit_normal[chosen]
+
+    def _holds(self, tri: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Bool (M,): is point p (M, 3) within eps of triangle tri (M,) (its plane, and inside
+        its edges grown by eps)?"""
+        c = self.corners[tri]
+        n = self.unit_normal[tri].astype(np.float64)
+        off = np.abs(np.einsum("mj,mj->m", n, p - c[:, 0]))
+        e = np.roll(c, -1, axis=1) - c
+        side = np.einsum("mkj,mj->mk", np.cross(e, p[:, None, :] - c), n)
+        return (off <= self.eps) & (side >= -self.eps * np.linalg.norm(e, axis=2)).all(axis=1)
 
     def _settle(
         self, origins: np.ndarray, dirs: np.ndarray, t_hit: np.ndarray, rays: np.ndarray,

@@ -117,3 +117,27 @@ def test_scans_hash_the_same_for_two_bvhs() -> None:
         return hashlib.sha256(scan.points.tobytes() + scan.labels.tobytes()).hexdigest()
 
     assert digest(m) == digest(_permuted(m, np.arange(len(m.triangles))[::-1].copy()))
+
+
+def test_a_hit_on_a_shared_edge_settles_to_one_triangle() -> None:
+    """A tilted quad split along its diagonal into two triangles of other albedos: a hit on the
+    diagonal gets the same triangle and normal whichever of the two Embree reported; a hit
+    inside one of them keeps it."""
+    v = np.array([[0, 0, 0], [4, 0, 1], [4, 4, 3], [0, 4, 2]], np.float32)
+    tris = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    ties = CoplanarTies.of(v, tris, np.array([1, 0]))
+    assert not ties.flagged.any()  # not an axis-aligned plane: only the edge rule applies
+    origin = np.array([[2.0, 2.0, 10.0]], np.float32)
+    on_edge = np.array([2.0, 2.0, 1.5])  # the diagonal's midpoint
+    inside = np.array([3.0, 1.0, 1.25])  # in triangle 0 only
+    outcomes = []
+    for target, tri in ((on_edge, 0), (on_edge, 1), (inside, 0)):
+        d = (target - origin[0]).astype(np.float32)[None]
+        t = np.array([1.0], np.float32)
+        prim = np.array([tri])
+        normals = np.zeros((1, 3), np.float32)
+        ties.resolve(origin, d, t, prim, normals)
+        outcomes.append((int(prim[0]), normals[0].tolist()))
+    assert outcomes[0] == outcomes[1]
+    assert outcomes[0][0] == 1  # the lower attribute id
+    assert outcomes[2][0] == 0
