@@ -1,6 +1,8 @@
 """Per-stage cost of the camera path without client labels (segmenter -> SGBM -> points ->
 BEV, with or without the open3d geometry stage -> inpaint -> plan), on the shipped stereo
-sample (1242 x 375), through ``planning.pipeline.plan`` with the shipped weights.
+sample (1242 x 375), through ``planning.pipeline.plan`` with the shipped weights; each with
+the stereo confidence mask (``perception.stereo.confidence``, the default, inside the
+"stereo" stage) and without it.
 
     .venv/bin/python bench/camera_path.py [--runs 7]
 """
@@ -22,6 +24,7 @@ from perception.grid import DEFAULT_GRID as G  # noqa: E402
 from perception.inpainting.infer import Inpainter  # noqa: E402
 from perception.io import read_calib  # noqa: E402
 from perception.segmentation.segmenter import default_segmenter  # noqa: E402
+from perception.stereo.confidence import DEFAULT_CONFIDENCE  # noqa: E402
 from perception.stereo.sgbm import SgbmConfig  # noqa: E402
 from planning.pipeline import Models, PlanQuery, StereoInput, Timer, plan  # noqa: E402
 
@@ -39,13 +42,14 @@ def main() -> None:
     seg = default_segmenter()
     print(f"stereo sample {left.shape[1]}x{left.shape[0]}, no client labels, goal 25,0, "
           f"median of {args.runs} runs after one warm-up")
-    print("| geometry | total ms | " + " | ".join(
+    print("| geometry | stereo confidence | total ms | " + " | ".join(
         ("segmentation", "stereo", "points", "bev", "inpaint", "plan")) + " |")
-    print("|---|---:|" + "---:|" * 6)
-    for mode in ("off", "on"):
+    print("|---|---|---:|" + "---:|" * 6)
+    for mode, conf in (("off", "off"), ("off", "on"), ("on", "off"), ("on", "on")):
         models = Models(inpainter=inpainter, inpainter_error=None, segmenter=seg,
                         segmenter_error=None, stereo=SgbmConfig(), stereo_error=None,
-                        geometry=mode)
+                        geometry=mode,
+                        stereo_confidence=DEFAULT_CONFIDENCE if conf == "on" else None)
         totals: list[float] = []
         stages: dict[str, list[float]] = {}
         for i in range(args.runs + 1):
@@ -59,7 +63,8 @@ def main() -> None:
                 stages.setdefault(k, []).append(v)
         cells = [f"{statistics.median(stages.get(k, [0.0])):.0f}"
                  for k in ("segmentation", "stereo", "points", "bev", "inpaint", "plan")]
-        print(f"| {mode} | {statistics.median(totals):.0f} | " + " | ".join(cells) + " |")
+        print(f"| {mode} | {conf} | {statistics.median(totals):.0f} | " + " | ".join(cells)
+              + " |")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,8 @@ Measures:
   straight in front of the car (rows 300-375, columns 450-800);
 * obstacle / free agreement with the lidar geometry map (the ground model of
   ``perception.geometry`` on the lidar-disparity cloud) on the cells both observe, for the SGBM
-  map with segmenter labels, with and without geometry deciding obstacles;
+  map with segmenter labels, with and without geometry deciding obstacles, with and without
+  the stereo confidence mask (``perception.stereo.confidence``; the service's default);
 * goals on the visible road 20-30 m ahead planned through ``planning.pipeline.plan`` with the
   shipped weights, geometry on (auto) and off.
 
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -47,6 +49,12 @@ from perception.pipeline import (
     stereo_to_points,
 )
 from perception.segmentation.segmenter import Segmenter, default_segmenter
+from perception.stereo.confidence import (
+    DEFAULT_CONFIDENCE,
+    STRICT_LABEL_PROB,
+    confident_disparity,
+    segment_with_probability,
+)
 from perception.stereo.sgbm import SgbmConfig
 from planning.pipeline import Models, PlanQuery, StereoInput, Timer, plan
 
@@ -81,19 +89,29 @@ def main() -> None:
     every = np.ones((h, w), np.uint8)
     lidar_pts = stereo_to_points(left, right, calib, disparity=gt_disp, labels=every)
     truth = points_to_bev_map_with_geometry(lidar_pts, calib, (w, h), G).geometry.state
-    sgbm = stereo_disparity(left, right, SgbmConfig())
-    pts = stereo_to_points(left, right, calib, disparity=sgbm, labels=labels)
-    plain = points_to_bev_map(pts, calib, (w, h), G).classes
-    geo = points_to_bev_map_with_geometry(pts, calib, (w, h), G, geometry=GeometryConfig())
     print()
-    print("| stereo map (SGBM + segmenter) | cells both observe | obstacle / free agreement "
-          "with the lidar geometry map |")
-    print("|---|---:|---:|")
-    for name, classes in (("labels decide", plain), ("geometry decides (auto)", geo.bev.classes)):
-        both = (classes > 0) & (truth != UNKNOWN)
-        agree = OBSTACLE_TRAIN[classes[both]] == (truth[both] == OBSTACLE)
-        print(f"| {name} | {int(both.sum())} | {100 * agree.mean():.1f} % |")
-    print(f"conflicts overruled by geometry: {geo.conflicts}")
+    print("| stereo map (SGBM + segmenter) | stereo confidence | cells both observe | stereo "
+          "cells | obstacle / free agreement with the lidar geometry map |")
+    print("|---|---|---:|---:|---:|")
+    labels_p, prob = segment_with_probability(seg, left)
+    strict = replace(DEFAULT_CONFIDENCE, min_label_prob=STRICT_LABEL_PROB)
+    for conf in ("off", "on", f"on, label p >= {STRICT_LABEL_PROB}"):
+        if conf == "off":
+            sgbm = stereo_disparity(left, right, SgbmConfig())
+        else:
+            sgbm = confident_disparity(
+                left, right, SgbmConfig(), calib.focal * calib.baseline,
+                DEFAULT_CONFIDENCE if conf == "on" else strict, label_prob=prob).disparity
+        pts = stereo_to_points(left, right, calib, disparity=sgbm, labels=labels)
+        plain = points_to_bev_map(pts, calib, (w, h), G).classes
+        geo = points_to_bev_map_with_geometry(pts, calib, (w, h), G, geometry=GeometryConfig())
+        for name, classes in (("labels decide", plain),
+                              ("geometry decides (auto)", geo.bev.classes)):
+            both = (classes > 0) & (truth != UNKNOWN)
+            agree = OBSTACLE_TRAIN[classes[both]] == (truth[both] == OBSTACLE)
+            print(f"| {name} | {conf} | {int(both.sum())} | {int((classes > 0).sum())} | "
+                  f"{100 * agree.mean():.1f} % |")
+        print(f"conflicts overruled by geometry (confidence {conf}): {geo.conflicts}")
 
     inp = Inpainter.default(threads=2)
     print()
@@ -101,7 +119,7 @@ def main() -> None:
     print("|---|---|---|")
     for goal in ((20.0, 0.0), (25.0, 0.0), (30.0, 0.0), (25.0, -3.0)):
         row = []
-        for mode in ("auto", "off"):
+        for mode in ("auto", "off"):  # stereo confidence: the default (on)
             models = Models(inpainter=inp, inpainter_error=None, segmenter=seg,
                             segmenter_error=None, stereo=SgbmConfig(), stereo_error=None,
                             geometry=mode)

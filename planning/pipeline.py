@@ -29,7 +29,7 @@ import math
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any, Literal
 
@@ -52,6 +52,12 @@ from perception.pipeline import (
     stereo_to_points,
 )
 from perception.segmentation.segmenter import SegmenterLike
+from perception.stereo.confidence import (
+    DEFAULT_CONFIDENCE,
+    StereoConfidence,
+    confident_disparity,
+    segment_with_probability,
+)
 from planning.astar import astar
 from planning.belief import (
     DEFAULT_TRUST,
@@ -149,6 +155,10 @@ class Models:
         attributes ``name`` and ``version``.
     segmenter: ``rgb (H, W, 3) uint8 -> train ids (H, W) uint8`` (a ``Segmenter``).
     stereo: how disparity is computed, any ``perception.pipeline.stereo_disparity`` method.
+    stereo_confidence: which disparity pixels become points (``perception.stereo.confidence``:
+        left-right consistency, depth error, disparity edges); None keeps every matched
+        pixel. On by default: on the synthetic test sequence it raised the segmenter map's
+        obstacle accuracy and mIoU (docs/RESULTS.md, *Stereo confidence*).
     """
 
     inpainter: Any | None = None
@@ -157,6 +167,7 @@ class Models:
     segmenter_error: str | None = "not loaded"
     stereo: DisparitySource | None = None
     stereo_error: str | None = "not loaded"
+    stereo_confidence: StereoConfidence | None = DEFAULT_CONFIDENCE
     geometry: str = "auto"  # "auto" (with segmenter labels), "on" or "off"
 
 
@@ -297,9 +308,26 @@ def build_bev(
             "left", f"stereo matching is not available in this build ({models.stereo_error})"
         )
     segmented = inp.pixel_train is None
-    pixel = inp.pixel_train if not segmented else _segment(models, inp.left, "left", timer)
+    conf = models.stereo_confidence
+    prob = None
+    if (conf is not None and conf.min_label_prob > 0 and segmented
+            and hasattr(models.segmenter, "logits")):
+        with timer("segmentation"):
+            pixel, prob = segment_with_probability(models.segmenter, inp.left)
+    else:
+        pixel = inp.pixel_train if not segmented else _segment(models, inp.left, "left", timer)
     with timer("stereo"):
-        disparity = stereo_disparity(inp.left, inp.right, models.stereo)
+        if conf is None:
+            disparity = stereo_disparity(inp.left, inp.right, models.stereo)
+        else:
+            # Unreliable pixels (perception.stereo.confidence) become NaN: no point, their
+            # cells stay unknown. Client labels carry no probability: the label rule is off.
+            if prob is None and conf.min_label_prob > 0:
+                conf = replace(conf, min_label_prob=0.0)
+            disparity = confident_disparity(
+                inp.left, inp.right, models.stereo, inp.calib.focal * inp.calib.baseline, conf,
+                label_prob=prob,
+            ).disparity
     with timer("points"):
         # Unlabelled pixels (sky, ignored classes) give no points.
         sem = stereo_to_points(inp.left, inp.right, inp.calib, disparity=disparity, labels=pixel)

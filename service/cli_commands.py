@@ -99,6 +99,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(IMAGINE_STEREO)",
     )
     serve.add_argument(
+        "--stereo-confidence",
+        choices=("on", "off", "strict"),
+        help="drop unreliable disparity pixels (left-right check, depth error, disparity "
+        "edges) so their cells stay unknown: on (default), strict (also segmenter "
+        "probability < 0.7) or off (IMAGINE_STEREO_CONFIDENCE)",
+    )
+    serve.add_argument(
         "--psmnet",
         type=Path,
         help="PSMNet checkpoint for --stereo psmnet (the released format); if the file is "
@@ -240,6 +247,7 @@ _SERVE_FLAGS: dict[str, tuple[str, Callable[[Any], Any]]] = {
     "device": ("device", str),
     "runtime": ("runtime", str),
     "stereo": ("stereo", str),
+    "stereo_confidence": ("stereo_confidence", str),
     "psmnet": ("psmnet", Path),
     "geometry": ("geometry", str),
     "psmnet_align_corners": ("psmnet_align_corners", lambda text: text == "true"),

@@ -10,6 +10,7 @@ missing file, without the segmenter images sent without labels get a 422 asking 
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 
@@ -94,6 +95,11 @@ def load_models(settings: ServiceSettings) -> Models:
     models.segmenter, models.segmenter_error = load_segmenter(settings)
     models.stereo, models.stereo_error = load_stereo(settings)
     models.geometry = settings.geometry
+    if settings.stereo_confidence != "on":
+        from perception.stereo.confidence import DEFAULT_CONFIDENCE, STRICT_LABEL_PROB
+
+        models.stereo_confidence = (None if settings.stereo_confidence == "off" else replace(
+            DEFAULT_CONFIDENCE, min_label_prob=STRICT_LABEL_PROB))
     for name in ("inpainter", "segmenter", "stereo"):
         err = getattr(models, f"{name}_error")
         if err:

@@ -72,6 +72,15 @@ class ServiceSettings(BaseSettings):
         default="sgbm",
         description="Disparity backend: OpenCV SGBM (no weights) or PSMNet (needs --psmnet).",
     )
+    stereo_confidence: Literal["on", "off", "strict"] = Field(
+        default="on",
+        description=(
+            "Stereo confidence: only reliable disparity pixels (left-right consistent, small "
+            "expected depth error, away from disparity edges) become map points; strict also "
+            "drops pixels the segmenter labels with probability < 0.7; off keeps every "
+            "matched pixel (perception.stereo.confidence)."
+        ),
+    )
     psmnet: Path | None = Field(
         default=None,
         description=(

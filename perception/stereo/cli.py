@@ -1,7 +1,7 @@
 """``imagine eval-stereo``: disparity, segmentation and BEV scores of the stereo path.
 
     imagine eval-stereo --data data/synth [--sequences 10] [--psmnet CKPT] [--max-frames N] \
-        [--out DIR]
+        [--stereo-confidence on|off] [--label-prob P] [--geometry] [--out DIR]
 
 Prints a Markdown table; with ``--out`` writes DIR/results.json and DIR/results.md
 (``perception/stereo/evaluate.py`` defines every number).
@@ -42,6 +42,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--geometry", action="store_true",
                    help="also score the SGBM maps with the open3d ground model deciding "
                    "obstacle / free where the labels disagree (perception.geometry)")
+    p.add_argument("--stereo-confidence", choices=("on", "off"), default="on",
+                   help="keep only reliable disparity pixels in the SGBM/PSMNet maps: left-right "
+                   "consistency, depth error, disparity edges (perception.stereo.confidence; "
+                   "default on, as the service)")
+    p.add_argument("--label-prob", type=float, default=0.0, metavar="P",
+                   help="with --stereo-confidence on: also drop pixels whose segmenter "
+                   "probability is below P in the segmenter maps (default 0 = off)")
     p.add_argument("--max-frames", type=positive_int, default=None,
                    help="at most this many frames per sequence, evenly spaced (default: all)")
     p.add_argument("--out", type=Path, default=None,
@@ -66,6 +73,10 @@ def run_eval_stereo(args: argparse.Namespace) -> int:
 
     if not args.data.is_dir():
         raise CliError(f"--data {args.data}: no such directory")
+    if not 0 <= args.label_prob <= 1:
+        raise CliError(f"--label-prob must be in [0, 1], got {args.label_prob}")
+    if args.label_prob > 0 and args.stereo_confidence == "off":
+        raise CliError("--label-prob needs --stereo-confidence on")
     if args.threads:
         cv2.setNumThreads(args.threads)
         torch.set_num_threads(args.threads)
@@ -75,14 +86,21 @@ def run_eval_stereo(args: argparse.Namespace) -> int:
     psm = (load_psmnet(args.psmnet, align_corners=args.psmnet_align_corners == "true",
                        device=args.device) if args.psmnet else None)
     from perception.geometry import GeometryConfig
+    from perception.stereo.confidence import StereoConfidence
 
+    confidence = (StereoConfidence(min_label_prob=args.label_prob)
+                  if args.stereo_confidence == "on" else None)
     ev = evaluate_stereo(args.data, sequences, seg, sgbm=SgbmConfig(), psmnet=psm,
                          max_frames=args.max_frames, progress=not args.no_progress,
-                         geometry=GeometryConfig() if args.geometry else None)
+                         geometry=GeometryConfig() if args.geometry else None,
+                         confidence=confidence)
     result = ev.to_dict()
     result["sequences"] = sequences
     result["segmenter"] = repr(seg)
     result["sgbm_config"] = {k: getattr(SgbmConfig(), k) for k in SgbmConfig.__dataclass_fields__}
+    result["stereo_confidence"] = (None if confidence is None else
+                                   {k: getattr(confidence, k)
+                                    for k in StereoConfidence.__dataclass_fields__})
     command = "imagine " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     md = format_markdown(result, command)
     print(md)

@@ -18,13 +18,19 @@ Per voxel frame with a stereo pair (``image_2``, ``image_3``, ``disparity``, ``s
    observed by both the main stereo map and the lidar map ("common": the same cells for
    both); cells whose truth is unknown do not count. ``cells`` is the mean number of observed
    cells per frame.
+
+With ``confidence`` (``perception.stereo.confidence``; the CLI's default), the SGBM and PSMNet
+maps use only the reliable pixels (``confident_disparity``), and the disparity table gains the
+masked rows ``sgbm_confident`` / ``psmnet_confident`` (denser errors removed, density lower).
+With ``confidence.min_label_prob`` > 0 the segmenter maps also drop pixels whose label
+probability is below it (the true-label maps do not: the probability is the segmenter's).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +51,11 @@ from perception.pipeline import (
 )
 from perception.segmentation.evaluate import SegScores, read_semantic
 from perception.segmentation.segmenter import SegmenterLike
+from perception.stereo.confidence import (
+    StereoConfidence,
+    confident_disparity,
+    segment_with_probability,
+)
 from perception.stereo.metrics import DisparityCounts, disparity_counts
 from perception.stereo.psmnet import PSMNet
 from perception.stereo.sgbm import SgbmConfig
@@ -159,10 +170,12 @@ def evaluate_stereo(
     config: BevConfig = BevConfig(),
     progress: bool = True,
     geometry: GeometryConfig | None = None,
+    confidence: StereoConfidence | None = None,
 ) -> StereoEvaluation:
     """Score disparity, segmentation and BEV maps on the sequences' stereo frames (module
     docstring). With ``geometry``, the SGBM maps are also built with the ground model deciding
-    obstacle / free (``perception.geometry``), as ``*_geometry`` maps."""
+    obstacle / free (``perception.geometry``), as ``*_geometry`` maps; with ``confidence``, the
+    estimated-disparity maps keep only reliable pixels."""
     frames = stereo_frames(root, sequences, max_frames)
     ev = StereoEvaluation()
     sgbm = sgbm or SgbmConfig()
@@ -175,21 +188,37 @@ def evaluate_stereo(
         gt_disp = read_disparity_png(fr.file("disparity"))
         true_px = read_semantic(fr.file("semantic_2"))
         near = gt_disp >= calib.focal * calib.baseline / 35.0
-        disps = {"sgbm": stereo_disparity(left, right, sgbm)}
+        methods: dict[str, SgbmConfig | PSMNet] = {"sgbm": sgbm}
         if psmnet is not None:
-            disps["psmnet"] = stereo_disparity(left, right, psmnet)
-        for k, d in disps.items():
+            methods["psmnet"] = psmnet
+        disps: dict[str, np.ndarray] = {}  # what the maps use
+        scored: dict[str, np.ndarray] = {}  # the disparity table's rows
+        for k, method in methods.items():
+            if confidence is None:
+                disps[k] = scored[k] = stereo_disparity(left, right, method)
+            else:
+                cd = confident_disparity(left, right, method, calib.focal * calib.baseline,
+                                         replace(confidence, min_label_prob=0.0))
+                scored[k], disps[k] = cd.raw, cd.disparity
+                scored[f"{k}_confident"] = cd.disparity
+        for k, d in scored.items():
             ev.disparity[k] = ev.disparity.get(k, DisparityCounts()) + disparity_counts(d, gt_disp)
             ev.disparity_35m[k] = ev.disparity_35m.get(k, DisparityCounts()) + disparity_counts(
                 d, gt_disp, near)
-        seg = np.asarray(segmenter(left), dtype=np.uint8)
+        seg_disps = disps
+        if confidence is not None and confidence.min_label_prob > 0:
+            seg, prob = segment_with_probability(segmenter, left)
+            unsure = prob < confidence.min_label_prob
+            seg_disps = {k: np.where(unsure, np.float32(np.nan), d) for k, d in disps.items()}
+        else:
+            seg = np.asarray(segmenter(left), dtype=np.uint8)
         ev.seg_conf += confusion(seg, true_px)
         ev.frames.append(f"{fr.seq}/{fr.frame:06d}")
 
         # BEV maps: all built by the same pipeline functions.
         points = {
-            "stereo_sgbm_seg": stereo_to_points(left, right, calib, disparity=disps["sgbm"],
-                                                labels=seg),
+            "stereo_sgbm_seg": stereo_to_points(left, right, calib,
+                                                disparity=seg_disps["sgbm"], labels=seg),
             "stereo_sgbm_truelabels": stereo_to_points(left, right, calib,
                                                        disparity=disps["sgbm"], labels=true_px),
             "stereo_truedisp_truelabels": stereo_to_points(
@@ -197,7 +226,7 @@ def evaluate_stereo(
         }
         if psmnet is not None:
             points["stereo_psmnet_seg"] = stereo_to_points(
-                left, right, calib, disparity=disps["psmnet"], labels=seg)
+                left, right, calib, disparity=seg_disps["psmnet"], labels=seg)
         has_scan = seq.scan_path(fr.frame).is_file() and seq.label_path(fr.frame).is_file()
         if has_scan:
             points["lidar"] = lidar_to_points(seq.scan(fr.frame),

@@ -46,7 +46,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-__all__ = ["SgbmConfig", "sgbm_disparity", "sgbm_raw", "left_right_check"]
+__all__ = ["SgbmConfig", "sgbm_disparity", "sgbm_pair", "sgbm_raw", "left_right_check"]
 
 _MODES = {
     "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
@@ -147,6 +147,22 @@ def left_right_check(disp_left: np.ndarray, disp_right: np.ndarray,
         return inside & np.isfinite(d_r) & (np.abs(disp_left - d_r) <= max_diff)
 
 
+def sgbm_pair(left_rgb: np.ndarray, right_rgb: np.ndarray,
+              config: SgbmConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Both raw SGBM disparities of a rectified uint8 pair, no consistency check: (left-image
+    disparity, right-image disparity), each (H, W) float32 px, NaN where OpenCV gives none.
+    The right one is indexed by right-image pixels (a point at x_l in the left image sits at
+    x_r = x_l - d in the right one)."""
+    config = config or SgbmConfig()
+    left_rgb, right_rgb = np.asarray(left_rgb), np.asarray(right_rgb)
+    _check_pair(left_rgb, right_rgb)
+    disp = sgbm_raw(left_rgb, right_rgb, config)
+    # Right-image disparity: mirrored, the right image becomes a left image with the same sign
+    # of disparity (x_l' = x_r' - d), so the same matcher applies.
+    disp_r = sgbm_raw(right_rgb[:, ::-1], left_rgb[:, ::-1], config)[:, ::-1]
+    return disp, np.ascontiguousarray(disp_r)
+
+
 def sgbm_disparity(left_rgb: np.ndarray, right_rgb: np.ndarray,
                    config: SgbmConfig | None = None) -> np.ndarray:
     """Left-image disparity (H, W) float32 in pixels for a rectified uint8 pair; NaN = invalid
@@ -154,11 +170,8 @@ def sgbm_disparity(left_rgb: np.ndarray, right_rgb: np.ndarray,
     config = config or SgbmConfig()
     left_rgb, right_rgb = np.asarray(left_rgb), np.asarray(right_rgb)
     _check_pair(left_rgb, right_rgb)
-    disp = sgbm_raw(left_rgb, right_rgb, config)
     if not config.lr_check:
-        return disp
-    # Right-image disparity: mirrored, the right image becomes a left image with the same sign
-    # of disparity (x_l' = x_r' - d), so the same matcher applies.
-    disp_r = sgbm_raw(right_rgb[:, ::-1], left_rgb[:, ::-1], config)[:, ::-1]
+        return sgbm_raw(left_rgb, right_rgb, config)
+    disp, disp_r = sgbm_pair(left_rgb, right_rgb, config)
     disp[~left_right_check(disp, disp_r, config.lr_max_diff)] = np.nan
     return disp
