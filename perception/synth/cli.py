@@ -13,7 +13,8 @@ __all__ = ["register", "run_synth"]
 # The writer's defaults, spelled out here because ``perception.synth.writer`` pulls open3d and
 # numba and ``imagine --help`` builds this parser without generating anything. A test
 # (tests/perception/synth/test_writer.py) checks they equal SynthConfig()'s and PRESET_NAMES.
-PRESET_NAMES: tuple[str, ...] = ("suburb", "downtown", "residential")
+PRESET_NAMES: tuple[str, ...] = ("suburb", "downtown", "residential", "rural", "village", "town")
+MIXED_NAMES: tuple[str, ...] = ("mixed", "mixed-v2")
 DEFAULT_FRAMES_PER_SEQUENCE = 480
 DEFAULT_PRESET = "mixed"
 DEFAULT_SEED = 0
@@ -45,9 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"frames (10 Hz scans) per sequence; a voxel frame every 5th (default {DEFAULT_FRAMES_PER_SEQUENCE})",
     )  # fmt: skip
     p.add_argument(
-        "--preset", default=DEFAULT_PRESET, choices=[*PRESET_NAMES, "mixed"],
-        help="world style; mixed (default) cycles downtown, suburb, residential over the "
-        "sequences and makes 10 a suburb",
+        "--preset", default=DEFAULT_PRESET, choices=[*PRESET_NAMES, *MIXED_NAMES],
+        help="world style; mixed (default, world v3) cycles rural, village, town over the "
+        "sequences; mixed-v2 cycles downtown, suburb, residential and makes 10 a suburb",
     )  # fmt: skip
     p.add_argument(
         "--seed",

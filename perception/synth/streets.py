@@ -296,8 +296,11 @@ def _organic_network(style: StreetStyle, rng: np.random.Generator, size_m: float
     lo, hi = style.margin_m, size_m - style.margin_m
     spacing = float(rng.uniform(*style.block_m)) * 0.8
     nodes = _poisson_disk(rng, lo, hi, spacing)
-    if len(nodes) < 4:
-        raise ValueError(f"world too small for organic streets {spacing:.0f} m apart")
+    while len(nodes) < 4:  # a small world: closer junctions rather than no network
+        spacing *= 0.8
+        if spacing < 20.0:
+            raise ValueError(f"world too small for organic streets ({hi - lo:.0f} m inside the margin)")
+        nodes = _poisson_disk(rng, lo, hi, spacing)
     tri = Delaunay(nodes)
     links_set: set[tuple[int, int]] = set()
     for simplex in tri.simplices:

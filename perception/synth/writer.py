@@ -73,6 +73,8 @@ from perception.synth.voxels import (
 __all__ = [
     "PRESET_NAMES",
     "MIXED_CYCLE",
+    "MIXED_V2_CYCLE",
+    "MIXED_NAMES",
     "TEST_SEQUENCE_PRESET",
     "SynthConfig",
     "SequenceReport",
@@ -94,12 +96,16 @@ __all__ = [
     "config_with",
 ]
 
-PRESET_NAMES: tuple[str, ...] = ("suburb", "downtown", "residential")
-# "mixed": training sequences cycle through the presets; sequence 10 (the held-out test
-# sequence, suburban and green in the real data) is always a suburb.
-MIXED_CYCLE: tuple[str, ...] = ("downtown", "suburb", "residential")
+PRESET_NAMES: tuple[str, ...] = ("suburb", "downtown", "residential", "rural", "village", "town")
+# "mixed" (world v3, the default): every sequence, test sequences included, cycles rural,
+# village, town, so any four consecutive test sequences hold all three styles.
+# "mixed-v2": the world-v2 cycle (downtown, suburb, residential) with sequence 10 (the held-out
+# test sequence, suburban and green in the real data) a suburb.
+MIXED_CYCLE: tuple[str, ...] = ("rural", "village", "town")
+MIXED_V2_CYCLE: tuple[str, ...] = ("downtown", "suburb", "residential")
+MIXED_NAMES: tuple[str, ...] = ("mixed", "mixed-v2")
 TEST_SEQUENCE = 10
-TEST_SEQUENCE_PRESET = "suburb"
+TEST_SEQUENCE_PRESET = "suburb"  # of mixed-v2
 
 _STREAM_WORLD, _STREAM_LIDAR, _STREAM_CAMERA, _STREAM_DRIVE = 0, 1, 2, 3
 # Progress steps, a scan counting 1: what a voxel frame and a stereo pair cost beside it in a
@@ -152,9 +158,9 @@ class SynthConfig:
     def __post_init__(self) -> None:
         if self.frames_per_sequence < 1:
             raise ValueError(f"frames_per_sequence must be >= 1, got {self.frames_per_sequence}")
-        if self.preset != "mixed" and self.preset not in PRESET_NAMES:
+        if self.preset not in MIXED_NAMES and self.preset not in PRESET_NAMES:
             raise ValueError(
-                f"preset must be one of {', '.join(PRESET_NAMES)} or mixed, got {self.preset!r}"
+                f"preset must be one of {', '.join(PRESET_NAMES + MIXED_NAMES)}, got {self.preset!r}"
             )
         lo, hi = self.speed_mps
         if not 0 < lo <= hi:
@@ -213,13 +219,16 @@ def frame_name(frame: int) -> str:
 
 
 def preset_for_sequence(seq: int, preset: str) -> str:
-    """Preset of sequence ``seq``: ``preset`` itself, or for ``mixed`` the cycle
-    downtown, suburb, residential over 00, 01, 02, ... with sequence 10 a suburb."""
-    if preset != "mixed":
+    """Preset of sequence ``seq``: ``preset`` itself; for ``mixed`` the world-v3 cycle rural,
+    village, town over 00, 01, 02, ...; for ``mixed-v2`` the cycle downtown, suburb,
+    residential with sequence 10 a suburb."""
+    if preset == "mixed":
+        return MIXED_CYCLE[seq % len(MIXED_CYCLE)]
+    if preset != "mixed-v2":
         return preset
     if seq == TEST_SEQUENCE:
         return TEST_SEQUENCE_PRESET
-    return MIXED_CYCLE[seq % len(MIXED_CYCLE)]
+    return MIXED_V2_CYCLE[seq % len(MIXED_V2_CYCLE)]
 
 
 def sequence_rng(seed: int, seq: int, stream: int, frame: int | None = None) -> np.random.Generator:
@@ -267,12 +276,22 @@ def _done(paths: Iterable[Path]) -> bool:
     return all(p.is_file() for p in paths)
 
 
+def _read_manifest_json(path: Path) -> dict[str, Any]:
+    """A ``synth.json``, with the world-v2 mix of folders written before world v3 (config
+    preset ``mixed``, a v2 preset for the sequence) renamed ``mixed-v2``, which it is now."""
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError:
+        raise ValueError(f"{path}: not valid JSON; delete it or use another --out") from None
+    cfg = m.get("config", {})
+    if cfg.get("preset") == "mixed" and m.get("preset") in MIXED_V2_CYCLE:
+        m["config"] = {**cfg, "preset": "mixed-v2"}
+    return m
+
+
 def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
     if path.is_file():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError:
-            raise ValueError(f"{path}: not valid JSON; delete it or use another --out") from None
+        old = _read_manifest_json(path)
         if old != manifest:
             diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
             raise ValueError(
@@ -317,7 +336,7 @@ def read_manifest(seq_dir: str | Path) -> tuple[SynthConfig, dict[str, Any]]:
     path = Path(seq_dir) / "synth.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file (not a synthetic sequence?)")
-    manifest = json.loads(path.read_text(encoding="utf-8"))
+    manifest = _read_manifest_json(path)
     return SynthConfig.from_json(manifest["config"]), manifest
 
 

@@ -70,7 +70,7 @@ def test_v3_presets_have_narrow_roads_without_parking_lanes_in_the_country() -> 
     rural = PRESETS["rural"]
     assert rural.parking_prob == 0.0 and rural.four_lane_prob == 0.0
     lo, hi = (2 * w for w in rural.lane_width_m)
-    assert 3.4 <= lo and hi <= 4.8  # the real sequence-10 carriageways are 3.4-4.6 m
+    assert lo >= 3.4 and hi <= 4.8  # the real sequence-10 carriageways are 3.4-4.6 m
     assert all(PRESETS[p].layout == "organic" and PRESETS[p].roadside_veg_prob > 0
                for p in WORLD_V3_PRESETS)  # fmt: skip
 
@@ -121,3 +121,12 @@ def test_the_drive_is_not_on_the_lane_axis(village_pair: tuple[World, World]) ->
     assert 0.05 < np.median(lateral) <= 0.45
     on_road = veg.on_road(a[:, 0, 3], a[:, 1, 3])
     assert on_road.mean() > 0.97
+
+
+def test_a_small_world_still_gets_an_organic_network() -> None:
+    # A 300 m world of rural junctions ~130 m apart holds fewer than four of them: the
+    # junctions move closer instead of the world failing (as sequence 12 once did).
+    style = PRESETS["rural"].street_style()
+    for seed in range(6):
+        net = generate_network(style, np.random.default_rng(seed), 300.0)
+        assert len([e for e in net.edges if not e.stub]) >= 3

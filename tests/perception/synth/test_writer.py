@@ -328,11 +328,15 @@ def test_sequence_parsing_and_presets() -> None:
     for bad in ("a-b", "5-2", "", "100"):
         with pytest.raises(ValueError, match="--sequences"):
             parse_sequences(bad)
-    mixed = [preset_for_sequence(s, "mixed") for s in range(11)]
-    assert mixed[10] == "suburb"
-    assert set(mixed[:10]) == {"suburb", "downtown", "residential"}
-    assert mixed[0] == mixed[3] and mixed[0] != mixed[1]
+    v2 = [preset_for_sequence(s, "mixed-v2") for s in range(11)]
+    assert v2[10] == "suburb"
+    assert set(v2[:10]) == {"suburb", "downtown", "residential"}
+    assert v2[0] == v2[3] and v2[0] != v2[1]
     assert preset_for_sequence(10, "downtown") == "downtown"
+    # World v3 (the default mix): any four consecutive sequences, e.g. the test worlds 10-13,
+    # hold all three v3 styles.
+    v3 = [preset_for_sequence(s, "mixed") for s in range(10, 14)]
+    assert set(v3) == {"rural", "village", "town"}
 
 
 def test_cli_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -359,3 +363,24 @@ def test_cli_defaults_match_the_writer() -> None:
     assert cfg.seed == synth_cli.DEFAULT_SEED
     assert cfg.stereo == synth_cli.DEFAULT_STEREO
     assert cfg.lidar.azimuth_steps == synth_cli.DEFAULT_AZIMUTH_STEPS
+
+
+def test_world_v2_folders_written_as_mixed_read_and_resume_as_mixed_v2(tmp_path: Path) -> None:
+    """Folders generated before world v3 stored the v2 mix as preset "mixed": they regenerate
+    the same (v2) worlds and resume under --preset mixed-v2, while a v3 "mixed" run refuses them."""
+    cfg = dataclasses.replace(CFG, preset="mixed-v2")
+    out = tmp_path / "old"
+    generate(out, cfg, [4], make_world=toy_world, show_progress=False)
+    path = out / "sequences" / "04" / "synth.json"
+    m = json.loads(path.read_text())
+    assert m["preset"] == "suburb" and m["config"]["preset"] == "mixed-v2"
+    m["config"]["preset"] = "mixed"  # as a pre-v3 writer stored it
+    path.write_text(json.dumps(m, indent=2) + "\n")
+    read_cfg, _ = read_manifest(path.parent)
+    assert read_cfg.preset == "mixed-v2"
+    before = all_files(out)
+    generate(out, cfg, [4], make_world=toy_world, show_progress=False)  # resumes, rewrites nothing
+    assert all_files(out) == before
+    with pytest.raises(ValueError, match="other settings"):
+        generate(out, dataclasses.replace(CFG, preset="mixed"), [4], make_world=toy_world,
+                 show_progress=False)  # fmt: skip
