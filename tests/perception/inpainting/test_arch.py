@@ -168,13 +168,14 @@ def test_checkpoint_without_arch_loads_as_deepfill(tmp_path: Path) -> None:
     assert hasattr(inp.model, "refine") and inp.model.generator is None
 
 
-def test_shipped_weights_load_as_deepfill() -> None:
+def test_shipped_weights_load_as_the_arch_they_record() -> None:
     path = default_weights()
     if not path.is_file():
         pytest.skip("no shipped weights")
-    assert "arch" not in read_checkpoint(path)["config"]  # written before the field existed
+    recorded = read_checkpoint(path)["config"].get("arch", "deepfill")  # absent: written before
     inp = Inpainter.load(path)
-    assert inp.config.arch == "deepfill" and inp.model.generator is None
+    assert inp.config.arch == recorded
+    assert (inp.model.generator is None) == (recorded == "deepfill")
 
 
 @pytest.mark.parametrize("arch", ["lama", "unet"])
