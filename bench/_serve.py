@@ -22,26 +22,33 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def wait_ready(url: str, proc: subprocess.Popen, timeout_s: float, error: str) -> None:
+    """Poll ``url``/readyz until it answers 200; SystemExit(``error``) if ``proc`` ends or
+    ``timeout_s`` passes first."""
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit(error)
+        time.sleep(0.2)
+
+
 @contextmanager
 def running_service(args: list[str], ready_timeout_s: float = 120.0) -> Iterator[str]:
     """``imagine serve --port PORT *args`` -> its base URL once ready; stopped on exit."""
-    import httpx
 
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), *args]
     server = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True)
     try:
-        deadline = time.monotonic() + ready_timeout_s
-        while True:
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit("server did not become ready")
-            time.sleep(0.2)
+        wait_ready(url, server, ready_timeout_s, "server did not become ready")
         yield url
     finally:
         os.killpg(server.pid, signal.SIGINT)

@@ -42,7 +42,7 @@ import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench._requests import KINDS, REQUESTS  # noqa: E402
-from bench._serve import free_port, running_service  # noqa: E402
+from bench._serve import free_port, running_service, wait_ready  # noqa: E402
 
 NGINX_CONF = ROOT / "docker" / "nginx.conf"
 LOCUSTFILE = ROOT / "bench" / "locustfile.py"
@@ -100,16 +100,7 @@ def running_nginx(ports: list[int]) -> Iterator[str]:
         proc = subprocess.Popen([binary, "-p", str(prefix), "-c", str(main), "-e", "stderr"])
         url = f"http://127.0.0.1:{listen}"
         try:
-            deadline = time.monotonic() + 20
-            while True:
-                try:
-                    if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise SystemExit("nginx did not start (see its errors above)")
-                time.sleep(0.1)
+            wait_ready(url, proc, 20.0, "nginx did not start (see its errors above)")
             yield url
         finally:
             proc.terminate()
