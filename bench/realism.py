@@ -118,30 +118,17 @@ def real_stats(maps: Path) -> list[FrameStats]:
 
 def synthetic_stats(preset: str, seed: int, frames: int, every: int,
                     overrides: dict[str, object] | None = None) -> list[FrameStats]:  # fmt: skip
-    from perception.bev import scan_to_bev
+    from bench._synth_scans import camera_scans
     from perception.grid import DEFAULT_GRID
-    from perception.labels import raw_to_train
-    from perception.synth.lidar import LidarConfig, MeshScene, ray_directions, simulate_scan
-    from perception.synth.stereo import StereoConfig, kitti_calib
     from perception.synth.world import PRESETS, World, with_overrides
 
     world = World.generate(with_overrides(PRESETS[preset], **(overrides or {})), seed)
     poses = world.drive(frames, seed)
-    scene = MeshScene(world.mesh, nthreads=0)
-    cfg = LidarConfig()
-    dirs = ray_directions(cfg)
-    cam = StereoConfig()
-    calib = kitti_calib(cam)
-    rng = np.random.default_rng(seed)
     g = DEFAULT_GRID
     r0 = (g.rows - ROWS) // 2
+    crop = slice(r0, r0 + ROWS)
     out = []
-    for f in range(every // 2, frames, every):
-        scan = simulate_scan(scene, poses[f], cfg, rng, dirs)
-        train = raw_to_train(scan.labels.astype(np.int64), drop_moving=True)
-        bev = scan_to_bev(scan.points, train, calib, cam.image_size, g)
-        gt = world.truth_bev(poses[f], g)
-        crop = slice(r0, r0 + ROWS)
+    for _, bev, gt in camera_scans(world, poses, range(every // 2, frames, every), seed):
         out.append(frame_stats(bev.observed[crop], bev.mask[crop], gt[crop],
                                g.rows / 2 - 0.5 - r0))  # fmt: skip
     return out

@@ -16,18 +16,19 @@ and the baseline's replans.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from perception.bev import scan_to_bev
-from perception.grid import DEFAULT_GRID
-from perception.labels import OBSTACLE_TRAIN, raw_to_train
-from perception.synth.lidar import LidarConfig, MeshScene, ray_directions, simulate_scan
-from perception.synth.stereo import StereoConfig, kitti_calib
-from perception.synth.world import PRESETS, World, WorldConfig, with_overrides
-from planning.simulate import SimConfig, simulate
-from planning.trials import StartMode, common_free, sample_trials, sensor_cell
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._synth_scans import camera_scans  # noqa: E402
+from perception.labels import OBSTACLE_TRAIN  # noqa: E402
+from perception.synth.world import PRESETS, World, WorldConfig, with_overrides  # noqa: E402
+from planning.simulate import SimConfig, simulate  # noqa: E402
+from planning.trials import StartMode, common_free, sample_trials, sensor_cell  # noqa: E402
 
 
 def parse_overrides(items: list[str]) -> dict[str, object]:
@@ -49,20 +50,10 @@ def scene_rows(
     """Per-trial records of one world, its mean GT obstacle share and hull-unknown share."""
     world = World.generate(config, seed)
     poses = world.drive(frames, seed)
-    scene = MeshScene(world.mesh, nthreads=0)
-    cfg = LidarConfig()
-    dirs = ray_directions(cfg)
-    cam = StereoConfig()
-    calib = kitti_calib(cam)
-    rng = np.random.default_rng(seed)
     sim = SimConfig()
     out: list[dict] = []
     obst, unk = [], []
-    for f in range(0, frames, every):
-        scan = simulate_scan(scene, poses[f], cfg, rng, dirs)
-        train = raw_to_train(scan.labels.astype(np.int64), drop_moving=True)
-        bev = scan_to_bev(scan.points, train, calib, cam.image_size, DEFAULT_GRID)
-        gt_cls = world.truth_bev(poses[f], DEFAULT_GRID)
+    for f, bev, gt_cls in camera_scans(world, poses, range(0, frames, every), seed):
         base = OBSTACLE_TRAIN[bev.classes]
         gt = OBSTACLE_TRAIN[gt_cls]
         obst.append(gt.mean())
