@@ -27,7 +27,7 @@ from perception.inpainting.calibration import Calibration, load_sidecar
 from perception.inpainting.checkpoint import load_export
 from perception.inpainting.config import ARCH_NAMES, InpaintConfig
 from perception.inpainting.fusion import NearestFusion, fuse_nearest, fused_decision
-from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet, encode_input
+from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet, encode_input_np
 from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
 from perception.inpainting.runtime import (
     RUNTIMES,
@@ -202,12 +202,11 @@ class Inpainter:
 
         Observed cells keep their class and get one-hot probabilities.
         """
-        c = torch.from_numpy(classes.astype(np.int64))[None].to(self.device)
-        m = torch.from_numpy(mask.astype(bool))[None].to(self.device)
         if self.network is not None:
-            x = encode_input(c, m, self.config.prior)
-            probs = self.network(x.cpu().numpy())
+            probs = self.network(encode_input_np(classes, mask, self.config.prior))
         else:
+            c = torch.from_numpy(classes.astype(np.int64))[None].to(self.device)
+            m = torch.from_numpy(mask.astype(bool))[None].to(self.device)
             with torch.autocast(
                 self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"
             ):

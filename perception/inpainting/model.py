@@ -35,7 +35,7 @@ from perception.inpainting.attention import ContextualAttention
 from perception.inpainting.blocks import ConvELU, DilatedStack, UpConv
 from perception.inpainting.config import NUM_CLASSES, InpaintConfig
 from perception.inpainting.ffc import FFCGenerator
-from perception.inpainting.prior import prior_channels
+from perception.inpainting.prior import PRIOR_DISTANCE_CELLS, nearest_label, prior_channels
 from perception.inpainting.unet import UNetGenerator
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
 
@@ -46,6 +46,7 @@ __all__ = [
     "RefineNet",
     "Critic",
     "encode_input",
+    "encode_input_np",
     "composite",
     "complete",
     "obstacle_probability",
@@ -80,6 +81,33 @@ def encode_input(
     if prior:
         parts.append(prior_channels(classes, hole))
     return torch.cat(parts, dim=1)
+
+
+def encode_input_np(classes: np.ndarray, mask: np.ndarray, prior: bool = False) -> np.ndarray:
+    """``encode_input`` for one map in numpy, for the inference runtimes: train ids (H, W) int +
+    inpaint mask (H, W) bool -> (1, 22, H, W) float32, or (1, 42, H, W) with ``prior``.
+
+    Equal to ``encode_input(classes[None], mask[None], prior)`` but built in one zeroed array
+    by index writes: at 128 x 128 torch's one-hot, casts and concatenation cost more than the
+    ONNX network's own layers do on 2 cores.
+    """
+    c = np.asarray(classes).astype(np.intp, copy=False)
+    if c.ndim != 2 or np.shape(mask) != c.shape:
+        raise ValueError(f"classes {c.shape} and mask {np.shape(mask)} must be equal 2-D grids")
+    known = c > 0
+    hole = np.asarray(mask, bool) & ~known
+    h, w = c.shape
+    x = np.zeros((1, NUM_TRAIN + 2 + (NUM_TRAIN if prior else 0), h, w), np.float32)
+    rows, cols = np.indices((h, w), sparse=True)
+    x[0, c, rows, cols] = 1.0
+    x[0, NUM_TRAIN][hole] = 1.0
+    x[0, NUM_TRAIN + 1][~known & ~hole] = 1.0
+    if prior:
+        near, dist = nearest_label(c)
+        hr, hc = np.nonzero(hole & (near > 0))
+        x[0, NUM_TRAIN + 2 + near[hr, hc].astype(np.intp) - 1, hr, hc] = 1.0
+        x[0, -1][hole] = np.minimum(dist[hole] / PRIOR_DISTANCE_CELLS, 1.0)
+    return x
 
 
 def composite(x: torch.Tensor, probs: torch.Tensor) -> torch.Tensor:

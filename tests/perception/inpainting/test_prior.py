@@ -4,7 +4,7 @@ import torch
 
 from perception.inpainting.checkpoint import widen_inputs
 from perception.inpainting.config import IN_CHANNELS, InpaintConfig
-from perception.inpainting.model import InpaintNet, encode_input
+from perception.inpainting.model import InpaintNet, encode_input, encode_input_np
 from perception.inpainting.prior import PRIOR_DISTANCE_CELLS, nearest_label, prior_channels
 
 
@@ -37,6 +37,22 @@ def test_prior_channels_only_on_hole_cells():
     c2[0, 0, 0] = 9
     far = prior_channels(c2, torch.ones(1, 80, 80, dtype=torch.bool))
     assert far[0, 19, 79, 79] == 1.0
+
+
+@pytest.mark.parametrize("prior", [False, True])
+@pytest.mark.parametrize("observed", [0.0, 0.03, 0.4])
+def test_numpy_encoder_equals_the_torch_one(prior, observed):
+    rng = np.random.default_rng(int(observed * 100) + prior)
+    c = rng.integers(1, 20, (24, 40))
+    c[rng.random(c.shape) >= observed] = 0  # 0.0: nothing observed, the prior saturates
+    m = rng.random(c.shape) < 0.7
+    m[c > 0] |= rng.random(int((c > 0).sum())) < 0.5  # observed mask cells stay observed
+    want = encode_input(torch.from_numpy(c)[None], torch.from_numpy(m)[None], prior=prior)
+    got = encode_input_np(c.astype(np.uint8), m, prior=prior)
+    assert got.dtype == np.float32 and got.shape == tuple(want.shape)
+    np.testing.assert_array_equal(got, want.numpy())
+    with pytest.raises(ValueError, match="equal 2-D grids"):
+        encode_input_np(c, m[:, :-1])
 
 
 @pytest.mark.parametrize("size", [(16, 24), (64, 64)])
