@@ -91,6 +91,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stereo-geometry", choices=("auto", "on", "off"), default="auto",
                    help="Let the open3d ground model decide obstacle / free where the stereo "
                    "labels disagree: auto = with segmenter labels (default), on, off.")
+    p.add_argument("--stereo-confidence", choices=("on", "off", "strict"), default="on",
+                   help="Which disparities of the stereo study become points, as "
+                   "'imagine serve --stereo-confidence': on = left-right, depth-error, range and "
+                   "edge checks (default, the service's), strict = also drop pixels the "
+                   "segmenter is unsure of, off = keep every disparity.")
     p.add_argument("--seg-weights", metavar="FILE",
                    help="Segmenter weights for the stereo study (default weights/segmenter.pt).")
     p.add_argument("--quick", action="store_true",
@@ -167,6 +172,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
         sk_root=Path(args.sk_root) if args.sk_root else None,
         stereo_labels=args.stereo_labels,
         stereo_geometry=args.stereo_geometry,
+        stereo_confidence=args.stereo_confidence,
         seg_weights=Path(args.seg_weights) if args.seg_weights else None,
         test_sequences=tuple(parse_sequences(args.test_sequences, "--test-sequences")),
         lambda_sequences=tuple(parse_sequences(args.lambda_sequences, "--lambda-sequences")),

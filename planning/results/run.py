@@ -130,6 +130,7 @@ class ReproConfig:
     stereo: bool = True
     stereo_labels: str = "segmenter"  # "segmenter" or "oracle" (the semantic_2 ground truth)
     stereo_geometry: str = "auto"  # ground model decides obstacles: auto (segmenter labels)/on/off
+    stereo_confidence: str = "on"  # reliable-pixel rule of the stereo BEVs: on (the service's), off, strict
     seg_weights: Path | None = None  # None: weights/segmenter.pt
     quick: bool = False
     progress: bool = True
@@ -167,6 +168,9 @@ class ReproConfig:
         if self.stereo_geometry not in ("auto", "on", "off"):
             raise ValueError(f"stereo geometry must be auto, on or off, got "
                              f"{self.stereo_geometry!r}")
+        if self.stereo_confidence not in ("on", "off", "strict"):
+            raise ValueError(f"stereo confidence must be on, off or strict, got "
+                             f"{self.stereo_confidence!r}")
         if self.stereo_labels not in ("segmenter", "oracle"):
             raise ValueError(
                 f"stereo labels must be 'segmenter' or 'oracle', got {self.stereo_labels!r}")
@@ -503,7 +507,8 @@ def _stereo_study(
         cfg.stereo_geometry == "auto" and cfg.stereo_labels == "segmenter")
     src = None if cfg.sk_root is None else StereoSource(
         Path(cfg.sk_root), cfg.stereo_labels,  # type: ignore[arg-type]
-        None if cfg.seg_weights is None else Path(cfg.seg_weights), geometry)
+        None if cfg.seg_weights is None else Path(cfg.seg_weights), geometry,
+        cfg.stereo_confidence)  # type: ignore[arg-type]
     reason = stereo_unavailable(src)
     if reason is not None or src is None:
         return {"available": False, "reason": reason}, None, None, {}
@@ -519,13 +524,20 @@ def _stereo_study(
     docs, computed = _planning(cfg, "stereo", chosen, cache, lam, backend)
     plan = _planning_doc(chosen, buckets, docs, computed, _aggregates(cfg, docs, buckets))
     plan["showcase"] = {b: f.key for b, f in showcase(selected).items() if f.key in by_key}
+    from perception.stereo.confidence import STRICT_LABEL_PROB
+
     status = {
         "available": True,
         "reason": "SGBM disparity, labels from the "
         + ("default segmenter" if cfg.stereo_labels == "segmenter"
            else "ground-truth semantic_2 images (oracle)")
         + (", obstacles decided by the ground model where they disagree (geometry)"
-           if geometry else ""),
+           if geometry else "")
+        + {"on": ", unreliable disparities dropped (stereo confidence, the service's default)",
+           "strict": ", unreliable disparities and segmenter probabilities below "
+           f"{STRICT_LABEL_PROB} dropped (strict stereo confidence)",
+           "off": ", every disparity kept (no stereo confidence)"}[cfg.stereo_confidence],
+        "confidence": cfg.stereo_confidence,
         "labels": cfg.stereo_labels,
         "pairs": len(frames),
         "skipped": skipped,

@@ -21,9 +21,9 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -35,9 +35,13 @@ from perception.inpainting.data import pair_meta
 from perception.parallel import Backend, Shard, run_shards
 from planning.results.scenes import Frame, difficulty
 
+if TYPE_CHECKING:
+    from perception.stereo.confidence import StereoConfidence
+
 __all__ = ["StereoSource", "stereo_unavailable", "build_stereo_pairs"]
 
 LabelMode = Literal["segmenter", "oracle"]
+ConfidenceMode = Literal["on", "off", "strict"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,7 @@ class StereoSource:
     labels: LabelMode = "segmenter"
     seg_weights: Path | None = None  # None: the shipped default segmenter
     geometry: bool = False  # the open3d ground model decides obstacle / free (perception.geometry)
+    confidence: ConfidenceMode = "on"  # which disparity pixels become points, as in the service
 
 
 def _seg_path(src: StereoSource) -> Path:
@@ -72,6 +77,17 @@ def stereo_unavailable(src: StereoSource | None) -> str | None:
         return (f"not available: segmenter weights {_seg_path(src)} not found (train with "
                 "'imagine train-seg', or pass --seg-weights or --stereo-labels oracle)")
     return None
+
+
+def _confidence(src: StereoSource) -> StereoConfidence | None:
+    """The ``StereoConfidence`` of a mode, as ``imagine serve --stereo-confidence`` builds it."""
+    from perception.stereo.confidence import DEFAULT_CONFIDENCE, STRICT_LABEL_PROB
+
+    if src.confidence == "off":
+        return None
+    if src.confidence == "strict":
+        return replace(DEFAULT_CONFIDENCE, min_label_prob=STRICT_LABEL_PROB)
+    return DEFAULT_CONFIDENCE
 
 
 def _file_version(path: Path) -> str:
@@ -108,7 +124,8 @@ def _stereo_shard(
     it was skipped), ``progress(1)`` after each."""
     from perception.geometry import GeometryConfig
     from perception.io import Sequence, read_image
-    from perception.pipeline import LabelSource, stereo_to_bev
+    from perception.pipeline import DisparitySource, LabelSource, stereo_to_bev
+    from perception.stereo.confidence import confident_disparity, segment_with_probability
 
     labeller = None
     if src.labels == "segmenter":
@@ -124,6 +141,12 @@ def _stereo_shard(
         raise ValueError(f"stereo labels must be 'segmenter' or 'oracle', got {src.labels!r}")
     if src.geometry:
         source_key += "+geometry"
+    if src.confidence not in ("on", "off", "strict"):
+        raise ValueError(f"stereo confidence must be on, off or strict, got {src.confidence!r}")
+    conf = _confidence(src)
+    if conf is not None:
+        # Files written before the study had confidence carry no suffix: they are "off".
+        source_key += f"+confidence:{src.confidence}"
     sequences: dict[str, Sequence] = {}
 
     def one(f: Frame) -> tuple[Frame | None, str | None]:
@@ -161,8 +184,19 @@ def _stereo_shard(
         meta = pair_meta(f.path)
         grid = GridSpec.from_dict(meta["grid"]) if "grid" in meta else DEFAULT_GRID
         bev_cfg = BevConfig(**meta["bev_config"]) if "bev_config" in meta else BevConfig()
-        bev = stereo_to_bev(left, right, seq.calib, disparity="sgbm", labels=labels, grid=grid,
-                            config=bev_cfg, geometry=GeometryConfig() if src.geometry else None)
+        disparity: DisparitySource = "sgbm"
+        if conf is not None:
+            # The service's rule (planning.pipeline): unreliable pixels give no point; the
+            # strict label rule needs the segmenter's probability, oracle labels have none.
+            prob = None
+            if conf.min_label_prob > 0 and labeller is not None:
+                labels, prob = segment_with_probability(labeller, left)
+            c = conf if prob is not None else replace(conf, min_label_prob=0.0)
+            disparity = confident_disparity(left, right, "sgbm", seq.calib.focal
+                                            * seq.calib.baseline, c, label_prob=prob).disparity
+        bev = stereo_to_bev(left, right, seq.calib, disparity=disparity, labels=labels,
+                            grid=grid, config=bev_cfg,
+                            geometry=GeometryConfig() if src.geometry else None)
         with np.load(f.path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k in ("target", "target_world")}
         if bev.classes.shape != arrays["target"].shape:

@@ -190,14 +190,18 @@ GRID = GridSpec(0.0, 12.8, -6.4, 6.4, 0.2)  # 64 x 64 cells
 WALL_DISPARITY = 47  # px: a wall 700 * 0.54 / 47 = 8.04 m ahead
 
 
-def _write_stereo(root: Path, seq: str, frames: list[str]) -> None:
+def _write_stereo(root: Path, seq: str, frames: list[str], garble: int = 0) -> None:
     """A rectified pair of a textured wall facing the camera (constant disparity), labelled
-    building in ``semantic_2``, and a KITTI-like calibration (f = 700 px, baseline 0.54 m)."""
+    building in ``semantic_2``, and a KITTI-like calibration (f = 700 px, baseline 0.54 m).
+    ``garble`` > 0 replaces that many columns of the right image by unrelated texture, so the
+    left pixels that match there get inconsistent disparities."""
     rng = np.random.default_rng(0)
     h, w, d = 96, 320, WALL_DISPARITY
     left = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
     right = np.zeros_like(left)
     right[:, : w - d] = left[:, d:]  # left pixel x appears at x - d on the right
+    if garble:
+        right[:, 120 : 120 + garble] = rng.integers(0, 256, (h, garble, 3))
     p2 = np.array([[700.0, 0, 160, 0], [0, 700, 48, 0], [0, 0, 1, 0]])
     p3 = p2.copy()
     p3[0, 3] = -700 * 0.54
@@ -371,6 +375,34 @@ def test_stereo_pairs_place_the_wall_at_its_depth(tiny: tuple[Path, Path], tmp_p
     stamp = frames[0].path.stat().st_mtime_ns
     again, _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
     assert again[0].path.stat().st_mtime_ns == stamp  # reused, not rebuilt
+    with np.load(frames[0].path) as z:
+        assert str(z["source_key"]) == "oracle:semantic_2+confidence:on"
+
+
+def test_stereo_pairs_follow_the_confidence_mode(tiny: tuple[Path, Path], tmp_path: Path) -> None:
+    """The study's stereo BEVs use the service's reliable-pixel rule: "on" keeps only the
+    pixels that pass it, "off" keeps every disparity (the key of files written before the rule
+    existed), and a change of mode rebuilds the file."""
+    data, _ = tiny
+    sk = tmp_path / "sk"
+    _write_stereo(sk, "10", ["000000"], garble=20)
+    frame = Frame(data / "10" / "000000.npz", "10", "000000", 0.5)
+    seen = {}
+    for mode in ("off", "on", "strict"):
+        src = StereoSource(sk, labels="oracle", confidence=mode)  # type: ignore[arg-type]
+        (f,), _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
+        with np.load(f.path) as z:
+            seen[mode] = (z["input"] > 0, str(z["source_key"]))
+    assert seen["off"][1] == "oracle:semantic_2"
+    assert seen["on"][1] == "oracle:semantic_2+confidence:on"
+    # Oracle labels carry no probability: strict falls back to the geometric checks.
+    assert np.array_equal(seen["strict"][0], seen["on"][0])
+    # The garbled columns give scattered false depths that the left-right check drops.
+    assert 0 < seen["on"][0].sum() < seen["off"][0].sum()
+    assert not (seen["on"][0] & ~seen["off"][0]).any()
+    with pytest.raises(ValueError, match="on, off or strict"):
+        build_stereo_pairs(StereoSource(sk, labels="oracle", confidence="maybe"),  # type: ignore[arg-type]
+                           [frame], tmp_path / "st2", False)
 
 
 def test_stereo_pairs_command_and_pooled_training(
