@@ -9,11 +9,13 @@ threads, p50 / p95 ms. The runs are interleaved: every round times each (configu
 threads) once in turn, so a change of the machine's load hits all rows alike. Also the whole
 ``Inpainter`` call on a map of ``--map`` cells (pooled by ``--map / --grid`` to the working grid)
 at 2 threads, and ONNX Runtime (``runtime.export_onnx``, CPU provider) at 1 and 2 intra-op
-threads where the architecture exports. The load average before and after is printed: on a
-shared machine read the rows against each other.
+threads where the architecture exports, and with ``--compile`` ``torch.compile`` (inductor,
+default mode; the compile time and the largest difference from eager are printed). The load
+average before and after is printed: on a shared machine read the rows against each other.
 
     .venv/bin/python bench/inpaint_arch.py --repeats 20
     .venv/bin/python bench/inpaint_arch.py --configs lama unet --grid 256 --map 256
+    .venv/bin/python bench/inpaint_arch.py --configs unet-w24-l5 lama-w24-b6 --compile
 """
 
 from __future__ import annotations
@@ -66,6 +68,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=20, help="timed rounds (default 20)")
     ap.add_argument("--warmup", type=int, default=2, help="untimed rounds first (default 2)")
     ap.add_argument("--no-onnx", action="store_true", help="skip ONNX Runtime")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time torch.compile (inductor; needs a C++ compiler)")
     args = ap.parse_args()
     if args.map % args.grid:
         raise SystemExit(f"--map {args.map} must be a multiple of --grid {args.grid}")
@@ -126,6 +130,25 @@ def main() -> int:
 
         for threads in (1, 2):
             runners.append((name, f"torch{threads}", (threads, forward)))
+        if args.compile:
+            try:
+                t0 = time.perf_counter()
+                compiled: Any = torch.compile(model.forward_encoded)
+                xc = x.contiguous(memory_format=torch.channels_last)
+                with torch.inference_mode():
+                    got = compiled(xc).refined
+                    want = model.forward_encoded(xc).refined
+                row["compile_s"] = time.perf_counter() - t0
+                row["compile_diff"] = float((got - want).abs().max())
+
+                def run_compiled(fn: Any = compiled, xc: Any = xc) -> None:
+                    with torch.inference_mode():
+                        fn(xc)
+
+                for threads in (1, 2):
+                    runners.append((name, f"compile{threads}", (threads, run_compiled)))
+            except Exception as exc:  # no compiler, unsupported op: the table says why
+                row["compile_error"] = f"{type(exc).__name__}: {exc}"
         runners.append((name, "inpainter2", (2, call)))
         if ort is not None:
             from perception.inpainting.runtime import export_onnx
@@ -167,8 +190,9 @@ def main() -> int:
     print(
         "| config | params | weights MB | GFLOP | torch 1t p50 / p95 ms | torch 2t p50 / p95 ms "
         "| Inpainter 2t p50 ms | ONNX 1t p50 ms | ONNX 2t p50 ms |"
+        + (" compile 1t p50 ms | compile 2t p50 ms |" if args.compile else "")
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if args.compile else ""))
     for name, row in rows.items():
         t = row["times"]
 
@@ -181,8 +205,14 @@ def main() -> int:
             f"| {name} | {row['params']:,} | {row['mb']:.1f} | {row['gflop']:.2f} | "
             f"{cell('torch1')} | {cell('torch2')} | {cell('inpainter2', False)} | "
             f"{cell('onnx1', False)} | {cell('onnx2', False)} |"
+            + (f" {cell('compile1', False)} | {cell('compile2', False)} |" if args.compile else "")
         )
     for name, row in rows.items():
+        if "compile_s" in row:
+            print(f"{name}: torch.compile took {row['compile_s']:.1f} s (first call); largest "
+                  f"logit difference from eager {row['compile_diff']:.2e}")
+        if "compile_error" in row:
+            print(f"{name}: torch.compile failed ({row['compile_error'][:200]})")
         if "onnx_error" in row:
             print(f"{name}: no ONNX export ({row['onnx_error'][:200]})")
     return 0
