@@ -87,10 +87,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     serve.add_argument("--device", help="torch device: cpu or cuda (default cpu; IMAGINE_DEVICE)")
     serve.add_argument(
         "--runtime",
-        choices=("torch", "onnx"),
-        help="inference runtime of the inpainting network: torch (default) or onnx (ONNX "
-        "Runtime, the onnx extra; the graph is exported from the weights at start-up) "
-        "(IMAGINE_RUNTIME)",
+        choices=("torch", "onnx", "compile"),
+        help="inference runtime of the inpainting network: torch (default), onnx (ONNX "
+        "Runtime, the onnx extra; the graph is exported from the weights at start-up) or "
+        "compile (torch.compile; needs a C++ compiler; compiled at warm-up) (IMAGINE_RUNTIME)",
     )
     serve.add_argument(
         "--stereo",

@@ -61,11 +61,12 @@ class ServiceSettings(BaseSettings):
         description="Load a segmentation model at all (False: images need client labels).",
     )
     device: str = Field(default="cpu", description="torch device for the models.")
-    runtime: Literal["torch", "onnx"] = Field(
+    runtime: Literal["torch", "onnx", "compile"] = Field(
         default="torch",
         description=(
-            "Inference runtime of the inpainting network: torch (eager) or onnx (ONNX Runtime, "
-            "CPU; needs the onnx extra; exported from the weights when the models load)."
+            "Inference runtime of the inpainting network: torch (eager), onnx (ONNX Runtime, "
+            "CPU; needs the onnx extra; exported from the weights when the models load) or "
+            "compile (torch.compile; needs a C++ compiler; compiled at warm-up, 15-30 s)."
         ),
     )
     stereo: Literal["sgbm", "psmnet"] = Field(

@@ -31,6 +31,7 @@ from perception.inpainting.model import OBSTACLE_CHANNELS, InpaintNet, encode_in
 from perception.inpainting.resample import pad_to_multiple, pool_map, upsample
 from perception.inpainting.runtime import (
     RUNTIMES,
+    CompiledNetwork,
     OnnxNetwork,
     ProbsNetwork,
 )
@@ -98,8 +99,8 @@ class Inpainter:
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         if runtime not in RUNTIMES:
             raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
-        if runtime == "onnx" and precision != "fp32":
-            raise ValueError("the onnx runtime runs fp32 only (precision='fp32')")
+        if runtime != "torch" and precision != "fp32":
+            raise ValueError(f"the {runtime} runtime runs fp32 only (precision='fp32')")
         self.device = torch.device(device)
         self.precision = precision
         self.model = model.to(self.device).eval()
@@ -123,6 +124,8 @@ class Inpainter:
         None: torch eager."""
         if runtime == "onnx":
             self.network = OnnxNetwork(model, threads=threads, meta=self.meta, version=version)
+        elif runtime == "compile":
+            self.network = CompiledNetwork(model)
 
     @classmethod
     def _load_onnx(cls, path: Path, threads: int | None) -> Inpainter:
@@ -157,7 +160,9 @@ class Inpainter:
         runtime's intra-op threads. ``precision`` ``"bf16"`` runs the network under bfloat16
         autocast (about 2.5x faster on CPUs with AMX/AVX512-BF16; class argmax may differ on
         near-ties). ``runtime`` ``"onnx"`` runs the network on ONNX Runtime (exported from the
-        checkpoint on first use of each working shape; ``perception.inpainting.runtime``).
+        checkpoint on first use of each working shape; ``perception.inpainting.runtime``),
+        ``"compile"`` through ``torch.compile`` (compiled on first use of each shape; needs a
+        C++ compiler).
         """
         path = Path(path)
         if threads is not None:

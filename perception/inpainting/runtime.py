@@ -1,4 +1,5 @@
-"""Inference runtimes for the inpainting network: torch (eager) or ONNX Runtime.
+"""Inference runtimes for the inpainting network: torch (eager), ONNX Runtime or
+``torch.compile``.
 
 The network is the only part of ``Inpainter`` that a runtime replaces: encoding (one-hot, the
 nearest-observed prior, which needs scipy), pooling, fusion and calibration stay in numpy
@@ -14,6 +15,11 @@ applies). ``OnnxNetwork`` runs such graphs with the CPU execution provider, all 
 optimisations on, ``threads`` intra-op threads; built from a torch model it exports a graph for
 each new working shape on first use (a few seconds), built from a file it serves only the
 file's shape. Needs the ``onnx`` extra (``pip install onnxruntime``).
+
+Compile: ``CompiledNetwork`` runs ``torch.compile`` (inductor, static shapes: one compiled graph
+per working shape, built on first use, 15-30 s on 2 cores) of the same head, channels_last. It
+generates and builds C++ kernels, so it needs a C++ compiler on the machine (``g++`` or
+``$CXX``; not in the slim Docker image) and says so when none is found.
 
 Architectures (``InpaintConfig.arch``): all three export through the TorchScript exporter at
 opset ``ONNX_OPSET``. ``lama``'s FFTs (``torch.fft.rfft2`` / ``irfft2``) have no TorchScript
@@ -48,9 +54,10 @@ __all__ = [
     "write_onnx",
     "read_onnx_metadata",
     "OnnxNetwork",
+    "CompiledNetwork",
 ]
 
-RUNTIMES = ("torch", "onnx")
+RUNTIMES = ("torch", "onnx", "compile")
 ONNX_OPSET = 17
 
 ProbsNetwork = Callable[[np.ndarray], np.ndarray]
@@ -235,3 +242,30 @@ class OnnxNetwork:
             sess = self.sessions[shape]
         (probs,) = sess.run(None, {"x": np.ascontiguousarray(x, dtype=np.float32)})
         return probs[0]
+
+
+class CompiledNetwork:
+    """``torch.compile`` of the network + softmax (module docstring): callable (1, C, h, w)
+    float32 -> (19, h, w) float32, like ``OnnxNetwork``."""
+
+    def __init__(self, model: InpaintNet) -> None:
+        import os
+        import shutil
+
+        cxx = os.environ.get("CXX", "g++")
+        if shutil.which(cxx) is None and shutil.which("c++") is None:
+            raise RuntimeError(
+                f"the compile runtime needs a C++ compiler for torch.compile ({cxx!r} not found); "
+                "install g++ or use --runtime onnx"
+            )
+        net = InpaintNet(model.config)
+        net.load_state_dict({k: v.detach().cpu() for k, v in model.state_dict().items()})
+        head = _ProbsHead(net.eval()).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        self._fn: Any = torch.compile(head, dynamic=False)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """(1, C, h, w) float32 -> (19, h, w) float32 class probabilities."""
+        t = torch.from_numpy(np.ascontiguousarray(x, np.float32))
+        with torch.inference_mode():
+            out = self._fn(t.contiguous(memory_format=torch.channels_last))
+        return out[0].float().contiguous().numpy()
