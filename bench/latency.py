@@ -7,7 +7,8 @@ samples (``service/samples``: lidar wedge scan + labels, BEV PNG, stereo pair 12
 its labels image; stereo runs SGBM). Weights: the shipped ``weights/inpaint.pt``.
 
 For each torch thread count (``--threads``) and inference runtime (``--runtimes``: torch
-eager fp32, ``bf16`` = torch bf16 autocast, ``onnx`` = ONNX Runtime) it prints one table row
+eager fp32, ``bf16`` = torch bf16 autocast, ``onnx`` = ONNX Runtime, ``compile`` =
+torch.compile) it prints one table row
 per (request, stage) with p50 / p95 over ``--repeats`` runs after ``--warmup`` runs, and the
 inpainting network alone on the 256 x 256 map. All rows come from one process, side by side.
 
@@ -80,7 +81,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--runtimes", nargs="+", default=["torch", "bf16", "onnx"],
-                    choices=["torch", "bf16", "onnx"])
+                    choices=["torch", "bf16", "onnx", "compile"])
     ap.add_argument("--requests", nargs="+", default=["lidar", "bev", "stereo"])
     args = ap.parse_args()
 
@@ -109,7 +110,7 @@ def main() -> None:
         torch.set_num_threads(threads)
         for rt in args.runtimes:
             inp = Inpainter.default(
-                threads=threads, runtime="onnx" if rt == "onnx" else "torch",
+                threads=threads, runtime=rt if rt in ("onnx", "compile") else "torch",
                 precision="bf16" if rt == "bf16" else "fp32",
             )
             models = Models(inpainter=inp, inpainter_error=None, stereo=SgbmConfig(),
