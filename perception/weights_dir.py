@@ -1,8 +1,8 @@
 """Where the shipped weights are looked for: ``IMAGINE_WEIGHTS_DIR``, else the source tree's
 ``weights/``, else the installed data package ``imagine_weights``.
 
-The default checkpoints (``inpaint.pt`` with its ``inpaint.calibration.json``, and
-``segmenter.pt``) live beside the sources in ``weights/`` (a source checkout or an editable
+The default checkpoints (``inpaint.pt``, with its ``inpaint.calibration.json`` when it has one,
+and ``segmenter.pt``) live beside the sources in ``weights/`` (a source checkout or an editable
 install). A wheel (``pip install .``) carries the same files as the data-only package
 ``imagine_weights`` (see setup.py), found by the import system. A container with the
 weights on a volume, or a test that wants other weights, points ``IMAGINE_WEIGHTS_DIR`` at a

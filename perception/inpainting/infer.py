@@ -221,10 +221,12 @@ class Inpainter:
         hole = mask & ~known
         out = classes.astype(np.uint8).copy()
         out[hole] = (probs[:, hole].argmax(0) + 1).astype(np.uint8)
-        onehot = np.zeros_like(probs)
+        # In place: a runtime's output is this call's own array (torch's .numpy() shares the
+        # softmax tensor made above); one-hot on the observed cells.
+        probs = np.ascontiguousarray(probs)
         kr, kc = np.nonzero(known)
-        onehot[classes[known].astype(np.intp) - 1, kr, kc] = 1.0
-        probs = np.where(known[None], onehot, probs)
+        probs[:, kr, kc] = 0.0
+        probs[classes[known].astype(np.intp) - 1, kr, kc] = 1.0
         return out, probs
 
     def __call__(

@@ -55,10 +55,13 @@ def test_missing_files_are_named_in_that_folder(tmp_path, monkeypatch) -> None:
 
 @pytest.mark.skipif(not (SOURCE_WEIGHTS_DIR / "inpaint.pt").is_file(), reason="no shipped weights")
 def test_weights_load_from_that_folder_with_their_calibration(tmp_path, monkeypatch) -> None:
-    for name in ("inpaint.pt", "inpaint.calibration.json"):
-        (tmp_path / name).symlink_to(SOURCE_WEIGHTS_DIR / name)
+    # The shipped weights that carry a calibration file (the default ships none), under the
+    # default's names in the folder.
+    for name, src in (("inpaint.pt", "inpaint-deepfill.pt"),
+                      ("inpaint.calibration.json", "inpaint-deepfill.calibration.json")):
+        (tmp_path / name).symlink_to(SOURCE_WEIGHTS_DIR / src)
     monkeypatch.setenv(WEIGHTS_DIR_ENV, str(tmp_path))
-    shipped = infer.Inpainter.load(SOURCE_WEIGHTS_DIR / "inpaint.pt")
+    shipped = infer.Inpainter.load(SOURCE_WEIGHTS_DIR / "inpaint-deepfill.pt")
     moved = infer.Inpainter.default()
     assert moved.version == shipped.version
     assert moved.calibration is not None and moved.calibration == shipped.calibration

@@ -1,4 +1,4 @@
-"""The service as a user starts it: the shipped weights (inpainter, its calibration, segmenter)
+"""The service as a user starts it: the shipped weights (inpainter, segmenter)
 on the shipped samples."""
 
 from __future__ import annotations
@@ -35,7 +35,9 @@ def test_shipped_models_load_and_report(shipped: TestClient) -> None:
     assert models["inpainter"]["loaded"] and models["segmenter"]["loaded"]
     assert models["stereo"] == {"loaded": True, "name": "sgbm", "version": None, "error": None}
     inpainter = shipped.app.state.runtime.models.inpainter
-    assert inpainter.calibration is not None  # weights/inpaint.calibration.json matches
+    # The default ships without a calibration file: the planning study chose its raw
+    # probabilities (weights/MODEL_CARD.md).
+    assert inpainter.calibration is None and inpainter.config.arch == "unet"
 
 
 def test_shipped_samples_plan(shipped: TestClient) -> None:

@@ -12,9 +12,18 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SHIPPED = ("inpaint.pt", "inpaint.calibration.json", "segmenter.pt")
+# The default inpainter (it ships without a calibration file, weights/MODEL_CARD.md), the
+# segmenter, and the opt-in networks, one with its calibration.
+SHIPPED = ("inpaint.pt", "segmenter.pt", "inpaint-deepfill.pt",
+           "inpaint-deepfill.calibration.json", "inpaint-lama.pt")
 
 pytestmark = pytest.mark.slow
+
+
+def _version(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +57,7 @@ def test_an_unpacked_wheel_serves_with_the_shipped_weights(wheel: Path, tmp_path
         f"assert weights_dir() == __import__('pathlib').Path({str(site / 'imagine_weights')!r})\n"
         "models = m.load_models(s.ServiceSettings(warmup=False))\n"
         "assert models.inpainter is not None, models.inpainter_error\n"
-        "assert models.inpainter.calibration is not None\n"
+        f"assert models.inpainter.version == {_version(ROOT / 'weights' / 'inpaint.pt')!r}\n"
         "assert models.segmenter is not None, models.segmenter_error\n"
         "print('ok', models.inpainter.version)\n"
     )
