@@ -8,12 +8,13 @@ from typing import Any
 import numpy as np
 
 
-def camera_scans(world: Any, poses: np.ndarray, frames: Iterable[int],
-                 seed: int) -> Iterator[tuple[int, Any, np.ndarray]]:  # fmt: skip
+def camera_scans(world: Any, poses: np.ndarray, frames: Iterable[int], seed: int,
+                 lidar: Any = None) -> Iterator[tuple[int, Any, np.ndarray]]:  # fmt: skip
     """For each frame: one HDL-64E scan cast from ``poses[f]`` ((N, 4, 4) world <- velodyne),
     its camera-view BEV (``scan_to_bev``, moving classes dropped) and the world-truth BEV
     ((rows, cols) train ids), on ``DEFAULT_GRID``. Scans draw from one generator seeded
-    ``seed``, in the order of ``frames``."""
+    ``seed``, in the order of ``frames``; ``lidar`` a ``LidarConfig`` (default: the
+    simulator's)."""
     from perception.bev import scan_to_bev
     from perception.grid import DEFAULT_GRID
     from perception.labels import raw_to_train
@@ -21,7 +22,7 @@ def camera_scans(world: Any, poses: np.ndarray, frames: Iterable[int],
     from perception.synth.stereo import StereoConfig, kitti_calib
 
     scene = MeshScene(world.mesh, nthreads=0)
-    cfg = LidarConfig()
+    cfg = LidarConfig() if lidar is None else lidar
     dirs = ray_directions(cfg)
     cam = StereoConfig()
     calib = kitti_calib(cam)

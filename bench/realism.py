@@ -117,9 +117,11 @@ def real_stats(maps: Path) -> list[FrameStats]:
 
 
 def synthetic_stats(preset: str, seed: int, frames: int, every: int,
-                    overrides: dict[str, object] | None = None) -> list[FrameStats]:  # fmt: skip
+                    overrides: dict[str, object] | None = None,
+                    porous_m: float = 0.0) -> list[FrameStats]:  # fmt: skip
     from bench._synth_scans import camera_scans
     from perception.grid import DEFAULT_GRID
+    from perception.synth.lidar import LidarConfig
     from perception.synth.world import PRESETS, World, with_overrides
 
     world = World.generate(with_overrides(PRESETS[preset], **(overrides or {})), seed)
@@ -128,7 +130,8 @@ def synthetic_stats(preset: str, seed: int, frames: int, every: int,
     r0 = (g.rows - ROWS) // 2
     crop = slice(r0, r0 + ROWS)
     out = []
-    for _, bev, gt in camera_scans(world, poses, range(every // 2, frames, every), seed):
+    lidar = LidarConfig(porous_vegetation_m=porous_m)
+    for _, bev, gt in camera_scans(world, poses, range(every // 2, frames, every), seed, lidar):
         out.append(frame_stats(bev.observed[crop], bev.mask[crop], gt[crop],
                                g.rows / 2 - 0.5 - r0))  # fmt: skip
     return out
@@ -165,6 +168,9 @@ def main() -> int:
     ap.add_argument("--every", type=int, default=40, help="a scan every N frames")
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="WorldConfig overrides applied to every preset (ranges: a,b)")  # fmt: skip
+    ap.add_argument("--porous", type=float, default=0.0, metavar="M",
+                    help="lidar: mean depth of returns inside foliage (LidarConfig."
+                    "porous_vegetation_m; default 0, solid crowns as in the data sets)")
     args = ap.parse_args()
     from bench.world_headroom import parse_overrides
 
@@ -181,7 +187,8 @@ def main() -> int:
             continue
         t0 = time.perf_counter()
         stats = [s for seed in args.seeds
-                 for s in synthetic_stats(name, seed, args.frames, args.every, overrides)]  # fmt: skip
+                 for s in synthetic_stats(name, seed, args.frames, args.every, overrides,
+                                          args.porous)]  # fmt: skip
         mixed += stats
         print(summary_row(f"{name} ({time.perf_counter() - t0:.0f} s)", stats), flush=True)
     if "mixed" in args.presets and mixed:

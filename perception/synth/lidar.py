@@ -21,7 +21,12 @@ Physics, kept deliberately simple (documented in docs/DATA.md):
 * surface roughness: a hit on a rough class (grass, bushes; ``ROUGHNESS_M``) lies a random
   height h ~ N(0, sigma) off the flat mesh, i.e. h / |cos(incidence)| further along the ray
   (clipped to ``max_roughness_shift_m``), so grazing rings on grass smear as in real scans;
-* range noise N(0, range_noise_m); returns nearer than ``min_range_m`` are dropped.
+* range noise N(0, range_noise_m); returns nearer than ``min_range_m`` are dropped;
+* porous vegetation (``porous_vegetation_m`` > 0; off by default, so every preset's data is
+  unchanged): a beam that meets foliage (raw class 70) returns from a leaf inside the crown,
+  an exponential depth of that mean past the surface it entered, but never past the crown's
+  far side (the next surface along the ray) nor ``max_porous_m``. Real crowns and hedges are
+  hit throughout their volume; a solid mesh is hit on its near face only.
 """
 
 from __future__ import annotations
@@ -88,6 +93,8 @@ class LidarConfig:
     grazing_power: float = 8.0
     roughness: bool = True  # per-class surface roughness (ROUGHNESS_M)
     max_roughness_shift_m: float = 1.5
+    porous_vegetation_m: float = 0.0  # mean depth of a return inside foliage; 0 = solid crowns
+    max_porous_m: float = 3.0
 
     def __post_init__(self) -> None:
         if self.n_beams < 1 or self.azimuth_steps < 1:
@@ -105,6 +112,8 @@ class LidarConfig:
         for name in ("dropout", "grazing_dropout"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"LidarConfig.{name} must lie in [0, 1]")
+        if not (self.porous_vegetation_m >= 0 and self.max_porous_m >= 0):
+            raise ValueError("LidarConfig: porous_vegetation_m and max_porous_m must be >= 0")
 
     @property
     def azimuth_step_deg(self) -> float:
@@ -129,6 +138,7 @@ NIR_REFLECTIVITY: dict[int, float] = {
     50: 0.35, 51: 0.25, 52: 0.30, 70: 0.50, 71: 0.22, 72: 0.32, 80: 0.30, 81: 0.90, 99: 0.30,
 }  # fmt: skip
 _DEFAULT_NIR = 0.3
+POROUS_CLASS = 70  # raw vegetation: crowns, bushes, hedges
 # Surface roughness (m, 1 sigma of the height of what a beam hits about the modelled plane):
 # the mesh is flat where real grass, bushes and gravel are not.
 ROUGHNESS_M: dict[int, float] = {
@@ -298,6 +308,18 @@ def simulate_scan(
         )
     else:
         rough_dr = 0.0
+    if cfg.porous_vegetation_m > 0:
+        # Drawn only when on, so the stream (and every dataset made without it) is unchanged.
+        depth = rng.exponential(cfg.porous_vegetation_m, n_rays)[idx]
+        leaf = np.flatnonzero(scene.tri_class[tri] == POROUS_CLASS)
+        if leaf.size:
+            ray = idx[leaf]
+            eps = 1e-3
+            inside = pose[:3, 3] + d_world[ray] * (t_hit[ray] + eps)[:, None]
+            t_far, _, _ = scene.cast(inside, d_world[ray])
+            room = np.maximum(np.minimum(t_far.astype(np.float64) - eps, cfg.max_porous_m), 0.0)
+            rng_t = rng_t.copy()
+            rng_t[leaf] += np.minimum(depth[leaf], room)
     r = rng_t + rough_dr + cfg.range_noise_m * noise
     keep = (rng_t <= max_r) & (u_drop >= p_drop) & (r >= cfg.min_range_m)
     idx, tri, r = idx[keep], tri[keep], r[keep]

@@ -332,3 +332,30 @@ def test_voxel_ground_truth_aligns_with_the_scan(toy: ToyWorld, toy_scene: MeshS
             checked += 1
             assert gt.invalid[q[:, 0], q[:, 1], q[:, 2]].mean() > 0.95
     assert checked >= 1
+
+
+def test_porous_foliage_returns_from_inside_the_crown() -> None:
+    """A hedge (raw 70) 6-9 m ahead, 3 m deep: solid, its points lie on the near face; porous,
+    they spread into the hedge (mean depth ~ the setting) and never beyond its far face. Off,
+    the scan is the solid one exactly (the random stream is untouched)."""
+    hedge = Part((6.0, -5.0, 0.0), (9.0, 5.0, 2.5), 70)
+    ground = Part((-50.0, -50.0, 0.0), (50.0, 50.0, 0.0), 40)
+    scene = MeshScene(toy_mesh([ground, hedge]))
+    solid = simulate_scan(scene, pose_at(), QUIET, np.random.default_rng(3))
+    again = simulate_scan(scene, pose_at(), dataclasses.replace(QUIET, porous_vegetation_m=0.0),
+                          np.random.default_rng(3))
+    np.testing.assert_array_equal(solid.points, again.points)
+    porous = simulate_scan(scene, pose_at(), dataclasses.replace(QUIET, porous_vegetation_m=1.0),
+                           np.random.default_rng(3))
+
+    def hedge_x(scan):  # noqa: ANN001, ANN202
+        sem = scan.labels & 0xFFFF
+        return scan.points[sem == 70, 0]
+
+    xs, xp = hedge_x(solid), hedge_x(porous)
+    assert len(xs) == len(xp) > 100
+    assert np.all(xs < 6.0 + 1e-3) and np.median(xs) > 5.99  # the near face (x = 6 m)
+    assert np.all((xp > 6.0 - 1e-3) & (xp < 9.0 + 1e-3))  # inside the hedge, never past it
+    assert 0.4 < np.mean(xp - 6.0) < 1.1  # ~1 m mean depth (clipped at the far face)
+    with pytest.raises(ValueError, match="porous"):
+        LidarConfig(porous_vegetation_m=-1.0)
