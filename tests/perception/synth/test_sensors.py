@@ -336,17 +336,17 @@ def test_voxel_ground_truth_aligns_with_the_scan(toy: ToyWorld, toy_scene: MeshS
 
 def test_porous_foliage_returns_from_inside_the_crown() -> None:
     """A hedge (raw 70) 6-9 m ahead, 3 m deep: solid, its points lie on the near face; porous,
-    they spread into the hedge (mean depth ~ the setting) and never beyond its far face. Off,
-    the scan is the solid one exactly (the random stream is untouched)."""
+    they spread into the hedge (mean depth ~ the setting) and never beyond its far face, and
+    every other return stays where it was."""
     hedge = Part((6.0, -5.0, 0.0), (9.0, 5.0, 2.5), 70)
     ground = Part((-50.0, -50.0, 0.0), (50.0, 50.0, 0.0), 40)
     scene = MeshScene(toy_mesh([ground, hedge]))
-    solid = simulate_scan(scene, pose_at(), QUIET, np.random.default_rng(3))
-    again = simulate_scan(scene, pose_at(), dataclasses.replace(QUIET, porous_vegetation_m=0.0),
-                          np.random.default_rng(3))
-    np.testing.assert_array_equal(solid.points, again.points)
-    porous = simulate_scan(scene, pose_at(), dataclasses.replace(QUIET, porous_vegetation_m=1.0),
+    cfg = dataclasses.replace(QUIET, range_noise_m=0.02)  # noise on: the draws must line up
+    solid = simulate_scan(scene, pose_at(), cfg, np.random.default_rng(3))
+    porous = simulate_scan(scene, pose_at(), dataclasses.replace(cfg, porous_vegetation_m=1.0),
                            np.random.default_rng(3))
+    ground_s, ground_p = (solid.labels & 0xFFFF) == 40, (porous.labels & 0xFFFF) == 40
+    np.testing.assert_array_equal(solid.points[ground_s], porous.points[ground_p])
 
     def hedge_x(scan):  # noqa: ANN001, ANN202
         sem = scan.labels & 0xFFFF
@@ -354,8 +354,8 @@ def test_porous_foliage_returns_from_inside_the_crown() -> None:
 
     xs, xp = hedge_x(solid), hedge_x(porous)
     assert len(xs) == len(xp) > 100
-    assert np.all(xs < 6.0 + 1e-3) and np.median(xs) > 5.99  # the near face (x = 6 m)
-    assert np.all((xp > 6.0 - 1e-3) & (xp < 9.0 + 1e-3))  # inside the hedge, never past it
+    assert np.all(xs < 6.0 + 0.1) and np.median(xs) > 5.95  # the near face (x = 6 m)
+    assert np.all((xp > 6.0 - 0.1) & (xp < 9.0 + 0.1))  # inside the hedge, never past it
     assert 0.4 < np.mean(xp - 6.0) < 1.1  # ~1 m mean depth (clipped at the far face)
     with pytest.raises(ValueError, match="porous"):
         LidarConfig(porous_vegetation_m=-1.0)
