@@ -96,6 +96,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "'imagine serve --stereo-confidence': on = left-right, depth-error, range and "
                    "edge checks (default, the service's), strict = also drop pixels the "
                    "segmenter is unsure of, off = keep every disparity.")
+    p.add_argument("--trials-on", choices=("all", "shared"), default="all",
+                   help="Cells a scene's start and goal are drawn on: free on every column's "
+                   "map (all, the method's; the network's argmax is one, so two networks get "
+                   "other trials) or free on the baseline and the truth only (shared: every "
+                   "network plans the same trials, runs compare paired; a goal inside a walls "
+                   "column's imagined obstacle is that column's failure).")
     p.add_argument("--seg-weights", metavar="FILE",
                    help="Segmenter weights for the stereo study (default weights/segmenter.pt).")
     p.add_argument("--quick", action="store_true",
@@ -173,6 +179,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
         stereo_labels=args.stereo_labels,
         stereo_geometry=args.stereo_geometry,
         stereo_confidence=args.stereo_confidence,
+        trials_on=args.trials_on,
         seg_weights=Path(args.seg_weights) if args.seg_weights else None,
         test_sequences=tuple(parse_sequences(args.test_sequences, "--test-sequences")),
         lambda_sequences=tuple(parse_sequences(args.lambda_sequences, "--lambda-sequences")),

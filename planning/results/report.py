@@ -266,7 +266,11 @@ def _intro_md(doc: Mapping) -> list[str]:
         f"{s['sim']['sensor_range']:g} cells, full 360-degree sense every "
         f"{s['sim']['sense_every']} moves, {s['trials']} trials per start mode and scene "
         f"(fixed: Gaussian with sigma {s['sigma']:g} cells around the sensor cell; random: "
-        f"uniform), seed {s['seed']}. The robot drives over "
+        f"uniform), seed {s['seed']}"
+        + ("; start and goal drawn on cells free on the baseline and the truth, the same for "
+           "every network (`--trials-on shared`; a goal inside a walls column's imagined "
+           "obstacle is that column's failure)" if s.get("trials_on") == "shared" else "")
+        + ". The robot drives over "
         + " / ".join("the complete world-truth BEV (`target_world`)" if g == "target_world"
                      else "the voxel ground truth (`target`)" for g in doc["test"]["planning_gt"])
         + "; unknown ground-truth cells count as free. Path steps are moves (the method counted "

@@ -131,6 +131,7 @@ class ReproConfig:
     stereo_labels: str = "segmenter"  # "segmenter" or "oracle" (the semantic_2 ground truth)
     stereo_geometry: str = "auto"  # ground model decides obstacles: auto (segmenter labels)/on/off
     stereo_confidence: str = "on"  # reliable-pixel rule of the stereo BEVs: on (the service's), off, strict
+    trials_on: str = "all"  # trial cells: free on every column's map (the method's) or "shared"
     seg_weights: Path | None = None  # None: weights/segmenter.pt
     quick: bool = False
     progress: bool = True
@@ -168,6 +169,9 @@ class ReproConfig:
         if self.stereo_geometry not in ("auto", "on", "off"):
             raise ValueError(f"stereo geometry must be auto, on or off, got "
                              f"{self.stereo_geometry!r}")
+        if self.trials_on not in ("all", "shared"):
+            raise ValueError(f"trials must be drawn on 'all' or 'shared' cells, got "
+                             f"{self.trials_on!r}")
         if self.stereo_confidence not in ("on", "off", "strict"):
             raise ValueError(f"stereo confidence must be on, off or strict, got "
                              f"{self.stereo_confidence!r}")
@@ -407,7 +411,8 @@ def _planning(
     key = _key({"v": 2, "weights": cache.inpainter.version, "kind": kind, "lam": lam,
                 "truth": cfg.planning_truth,
                 "lethal_p": cfg.lethal_p, "factor": cfg.plan_factor, "sim": asdict(cfg.sim),
-                "trials": cfg.trials, "seed": cfg.seed, "sigma": cfg.sigma})
+                "trials": cfg.trials, "seed": cfg.seed, "sigma": cfg.sigma,
+                **({"trials_on": cfg.trials_on} if cfg.trials_on != "all" else {})})
     folder = cfg.out / "scenes" / kind
     docs: dict[str, dict] = {}
     todo: list[Frame] = []
@@ -428,7 +433,7 @@ def _planning(
         header = {"key": key, "gt_source": src, "digest": _digest(inp, mask),
                   "frame": f.to_dict()}
         job = SceneJob(f.key, maps, cfg.trials, scene_seed(cfg.seed, f.sequence, f.frame),
-                       cfg.sigma, cfg.sim)
+                       cfg.sigma, cfg.sim, cfg.trials_on)
         return Shard(_scene_shard, (job, str(folder / f"{f.key}.json"), header))
 
     shards = [shard(f) for f in todo]

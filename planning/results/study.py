@@ -15,6 +15,11 @@ cell is occupied if any fine cell is):
 Unknown cells outside the hull are free on every map. Trials (per start mode) are sampled on
 the cells free on every map with a seed derived from (seed, sequence, frame), so a scene's
 trials do not depend on which other scenes run or on how many worker processes there are.
+The network's argmax is one of those maps, so two networks get different trials; with
+``SceneJob.trials_on = "shared"`` they are sampled on the cells free on the baseline and the
+truth only (what the trust-aware planner's lethal grid is for any network), so every network
+plans the same trials and runs compare paired; a goal inside a walls column's imagined
+obstacle then counts as that column's failure, as it would on a robot.
 """
 
 from __future__ import annotations
@@ -129,6 +134,7 @@ class SceneJob:
     seed: int
     sigma: float
     config: SimConfig
+    trials_on: str = "all"  # "all": free on every column's map (the method's); "shared"
 
 
 def _flat(cells: Sequence[tuple[int, int]]) -> list[int]:
@@ -149,7 +155,10 @@ def run_scene(job: SceneJob) -> dict:
     ``{"shape", "trials": {mode: TrialSet dict}, "records": {mode: {column: {"outcome",
     "moves", "replans"}}}, "figure": {column: drive of the Figure-5 trial (fixed start)}}``."""
     beliefs = job.maps.beliefs
-    free = common_free(beliefs.values())
+    if job.trials_on not in ("all", "shared"):
+        raise ValueError(f"trials_on must be 'all' or 'shared', got {job.trials_on!r}")
+    free = common_free(beliefs.values() if job.trials_on == "all"
+                       else [beliefs[BASELINE], beliefs[GT]])
     sets = _trial_sets(free, job.trials, job.seed, job.sigma)
     doc: dict = {"shape": list(job.maps.gt.shape), "trials": {}, "records": {}}
     for ts in sets:

@@ -337,6 +337,35 @@ def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> 
     assert _scene_records(out2) == records
 
 
+def test_shared_trials_are_the_same_for_every_network(tiny: tuple[Path, Path],
+                                                      tmp_path: Path) -> None:
+    """--trials-on shared draws a scene's trials where the baseline and the truth are free, so
+    two networks plan the same trials (paired runs); the default draws them where every
+    column's map is free, the network's argmax included."""
+    data, weights = tiny
+    torch.manual_seed(7)
+    cfg = InpaintConfig(width=4)
+    other = tmp_path / "other.pt"
+    save_export(other, InpaintNet(cfg), cfg, {"pool_factor": 2})
+
+    def trials(w: Path, out: Path, *extra: str) -> dict:
+        assert main(_args(data, w, out, "--no-docs", *extra)) == 0
+        return {p.name: json.loads(p.read_text())["trials"]
+                for p in sorted((out / "scenes" / "lidar").glob("*.json"))}
+
+    a = trials(weights, tmp_path / "a", "--trials-on", "shared")
+    b = trials(other, tmp_path / "b", "--trials-on", "shared")
+    assert a and a == b
+    doc = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert doc["settings"]["trials_on"] == "shared"
+    assert "--trials-on shared" in (tmp_path / "a" / "reproduction.md").read_text()
+    # The cache knows the rule: the default rule recomputes rather than reading these back.
+    shutil.copytree(tmp_path / "a", tmp_path / "c")
+    assert main(_args(data, weights, tmp_path / "c", "--no-docs")) == 0
+    assert json.loads((tmp_path / "c" / "results.json").read_text())["planning"]["lidar"][
+        "scenes_computed"] == 3
+
+
 def test_reproduce_reports_bad_input(tiny: tuple[Path, Path], tmp_path: Path,
                                      capsys: pytest.CaptureFixture) -> None:
     data, weights = tiny
