@@ -119,8 +119,13 @@ def session(device: torch.device, world: World | None = None) -> Iterator[World]
         dist.init_process_group("gloo", rank=world.rank, world_size=world.size)
     try:
         yield world
-    finally:
+    except BaseException:
         dist.destroy_process_group()
+        raise
+    # Leave together: a rank that tears its group down while a peer still talks to it can abort
+    # that peer on exit (gloo; seen once under load as SIGABRT after a finished run).
+    dist.barrier()
+    dist.destroy_process_group()
 
 
 def _comm_device() -> torch.device:
