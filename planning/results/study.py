@@ -137,6 +137,12 @@ class SceneJob:
     trials_on: str = "all"  # "all": free on every column's map (the method's); "shared"
 
 
+def _walled_in(start: tuple[int, int]) -> TrialResult:
+    """A trial whose goal lies inside a column's believed obstacle (possible with shared trials
+    only): no plan can end there, so the robot finds no path before it moves."""
+    return TrialResult(Outcome.NO_PATH, 0, 0, path=((int(start[0]), int(start[1])),), discovered=())
+
+
 def _flat(cells: Sequence[tuple[int, int]]) -> list[int]:
     return np.asarray(cells, dtype=np.int64).reshape(-1).tolist()
 
@@ -166,7 +172,8 @@ def run_scene(job: SceneJob) -> dict:
         for name, belief in beliefs.items():
             cost = job.maps.costs.get(name)
             results[name] = [
-                simulate(belief, job.maps.gt, t.start, t.goal, job.config, cell_cost=cost)
+                _walled_in(t.start) if belief[t.goal]  # only with shared trials
+                else simulate(belief, job.maps.gt, t.start, t.goal, job.config, cell_cost=cost)
                 for t in ts.trials
             ]
         doc["trials"][ts.mode.value] = ts.to_dict()

@@ -28,7 +28,8 @@ from planning.results.stats import (
     scene_means,
 )
 from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
-from planning.results.study import COLUMNS, records_to_results
+from planning.results.study import COLUMNS, SceneJob, SceneMaps, records_to_results, run_scene
+from planning.simulate import SimConfig
 from service.cli import main
 
 # ---------------------------------------------------------------- scenes
@@ -364,6 +365,28 @@ def test_shared_trials_are_the_same_for_every_network(tiny: tuple[Path, Path],
     assert main(_args(data, weights, tmp_path / "c", "--no-docs")) == 0
     assert json.loads((tmp_path / "c" / "results.json").read_text())["planning"]["lidar"][
         "scenes_computed"] == 3
+
+
+def test_shared_trials_count_a_walled_in_goal_as_that_columns_failure() -> None:
+    """With shared trials a goal may lie inside a walls column's imagined obstacle: that column
+    finds no path (it does not raise), the trust-aware column still plans there."""
+    free = np.zeros((24, 24), bool)
+    walls = free.copy()
+    walls[:, 12:] = True  # the argmax imagines the right half blocked
+    maps = SceneMaps(beliefs={"input": free, "inpainted": free, "argmax": walls,
+                              "nearest": free, "GT": free},
+                     costs={"inpainted": np.where(walls, 3.0, 1.0)})
+    job = SceneJob("t", maps, 20, 5, 4.0, SimConfig(sensor_range=8.0), "shared")
+    doc = run_scene(job)
+    goals = [g for _, g in doc["trials"]["random"]["trials"]]
+    inside = [g[1] >= 12 for g in goals]
+    assert any(inside) and not all(inside)
+    argmax = doc["records"]["random"]["argmax"]["outcome"]
+    ours = doc["records"]["random"]["inpainted"]["outcome"]
+    assert [o == "no_path" for o in argmax] == inside
+    assert all(o == "reached" for o in ours)
+    with pytest.raises(ValueError, match="all' or 'shared"):
+        run_scene(SceneJob("t", maps, 2, 5, 4.0, SimConfig(), "some"))
 
 
 def test_reproduce_reports_bad_input(tiny: tuple[Path, Path], tmp_path: Path,
