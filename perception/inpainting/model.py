@@ -35,7 +35,7 @@ from perception.inpainting.attention import ContextualAttention
 from perception.inpainting.blocks import ConvELU, DilatedStack, UpConv
 from perception.inpainting.config import NUM_CLASSES, InpaintConfig
 from perception.inpainting.ffc import FFCGenerator
-from perception.inpainting.prior import PRIOR_DISTANCE_CELLS, nearest_label, prior_channels
+from perception.inpainting.prior import prior_channels, write_prior
 from perception.inpainting.unet import UNetGenerator
 from perception.labels import NUM_TRAIN, OBSTACLE_TRAIN
 
@@ -103,10 +103,7 @@ def encode_input_np(classes: np.ndarray, mask: np.ndarray, prior: bool = False) 
     x[0, NUM_TRAIN][hole] = 1.0
     x[0, NUM_TRAIN + 1][~known & ~hole] = 1.0
     if prior:
-        near, dist = nearest_label(c)
-        hr, hc = np.nonzero(hole & (near > 0))
-        x[0, NUM_TRAIN + 2 + near[hr, hc].astype(np.intp) - 1, hr, hc] = 1.0
-        x[0, -1][hole] = np.minimum(dist[hole] / PRIOR_DISTANCE_CELLS, 1.0)
+        write_prior(c, hole, x[0, NUM_TRAIN + 2 :])
     return x
 
 

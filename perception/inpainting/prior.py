@@ -16,7 +16,8 @@ from scipy import ndimage
 
 from perception.labels import NUM_TRAIN
 
-__all__ = ["nearest_label", "prior_channels", "PRIOR_CHANNELS", "PRIOR_DISTANCE_CELLS"]
+__all__ = ["nearest_label", "write_prior", "prior_channels", "PRIOR_CHANNELS",
+           "PRIOR_DISTANCE_CELLS"]
 
 PRIOR_CHANNELS = NUM_TRAIN
 """19 one-hot channels (train ids 1..19 of the nearest observed cell) + 1 distance channel."""
@@ -36,6 +37,16 @@ def nearest_label(classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return classes[ri, ci].astype(np.uint8), dist.astype(np.float32)
 
 
+def write_prior(classes: np.ndarray, hole: np.ndarray, out: np.ndarray) -> None:
+    """The prior of one map into ``out`` (20, H, W) float, zero on entry: train ids (H, W) and
+    hole (H, W) bool -> channels 0..18 the one-hot of the nearest observed class, channel 19
+    ``min(distance / PRIOR_DISTANCE_CELLS, 1)``, both on hole cells only."""
+    near, dist = nearest_label(classes)
+    rows, cols = np.nonzero(hole & (near > 0))
+    out[near[rows, cols].astype(np.intp) - 1, rows, cols] = 1.0
+    out[-1][hole] = np.minimum(dist[hole] / PRIOR_DISTANCE_CELLS, 1.0)
+
+
 def prior_channels(classes: torch.Tensor, hole: torch.Tensor) -> torch.Tensor:
     """classes (B, H, W) int train ids, hole (B, H, W) bool -> (B, 20, H, W) float.
 
@@ -43,11 +54,8 @@ def prior_channels(classes: torch.Tensor, hole: torch.Tensor) -> torch.Tensor:
     cells; channel 19: ``min(distance / PRIOR_DISTANCE_CELLS, 1)`` on hole cells. Zero elsewhere.
     """
     c = classes.detach().to("cpu", torch.int64).numpy()
+    h = hole.detach().to("cpu", torch.bool).numpy()
     out = np.zeros((c.shape[0], PRIOR_CHANNELS) + c.shape[1:], np.float32)
     for i in range(c.shape[0]):
-        near, dist = nearest_label(c[i])
-        rows, cols = np.nonzero(near > 0)
-        out[i, near[rows, cols].astype(np.intp) - 1, rows, cols] = 1.0
-        out[i, -1] = np.minimum(dist / PRIOR_DISTANCE_CELLS, 1.0)
-    x = torch.from_numpy(out).to(classes.device)
-    return x * hole[:, None].to(x.dtype)
+        write_prior(c[i], h[i], out[i])
+    return torch.from_numpy(out).to(classes.device)

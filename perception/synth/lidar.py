@@ -318,8 +318,7 @@ def simulate_scan(
             inside = pose[:3, 3] + d_world[ray] * (t_hit[ray] + eps)[:, None]
             t_far, _, _ = scene.cast(inside, d_world[ray])
             room = np.maximum(np.minimum(t_far.astype(np.float64) - eps, cfg.max_porous_m), 0.0)
-            rng_t = rng_t.copy()
-            rng_t[leaf] += np.minimum(depth[leaf], room)
+            rng_t[leaf] += np.minimum(depth[leaf], room)  # rng_t is this scan's own copy
     r = rng_t + rough_dr + cfg.range_noise_m * noise
     keep = (rng_t <= max_r) & (u_drop >= p_drop) & (r >= cfg.min_range_m)
     idx, tri, r = idx[keep], tri[keep], r[keep]
