@@ -38,6 +38,7 @@ __all__ = [
     "BevConfig",
     "Bev",
     "camera_fov_mask",
+    "camera_view_cells",
     "points_to_bev",
     "hull_mask",
     "scan_to_bev",
@@ -182,16 +183,57 @@ def points_to_bev(
     return _top_class(xyz[keep], train[keep], grid, config.z_min, config.min_points)
 
 
-def hull_mask(classes: np.ndarray) -> np.ndarray:
+def camera_view_cells(
+    calib: Calib,
+    image_size: tuple[int, int],
+    grid: GridSpec = DEFAULT_GRID,
+    max_range: float = float("inf"),
+    min_depth: float = 0.1,
+    cam: int = 2,
+) -> np.ndarray:
+    """(H, W) bool: the cells in camera ``cam``'s horizontal field of view, i.e. whose centre,
+    raised to the camera's own height, projects inside the image (``image_size`` = (W, H))
+    with depth > ``min_depth`` m, and lies within ``max_range`` m (horizontal distance from
+    the velodyne origin). The camera's height is used so that only the bearing decides, not
+    whether the ground there is in the picture."""
+    if not max_range > 0:
+        raise ValueError(f"max_range must be > 0 m, got {max_range}")
+    # Camera centre: P = K [R | t] with R = I for rectified cameras, so C_cam0 = -K^-1 P[:, 3].
+    p = calib.P(cam)
+    centre_cam0 = -np.linalg.solve(p[:, :3], p[:, 3])
+    z_cam = float(calib.cam0_to_velo(centre_cam0[None, :])[0, 2])
+    rows, cols = grid.shape
+    r, c = np.mgrid[0:rows, 0:cols]
+    x, y = grid.cell_to_xy(r.ravel(), c.ravel())
+    xyz = np.stack([x, y, np.full_like(x, z_cam)], axis=1)
+    view = camera_fov_mask(xyz, calib, image_size, min_depth=min_depth, cam=cam)
+    if np.isfinite(max_range):
+        view &= np.hypot(x, y) <= max_range
+    return view.reshape(rows, cols)
+
+
+def hull_mask(classes: np.ndarray, extent: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: unknown cells (0) inside the convex hull of the observed cells (> 0).
 
-    Fewer than three observed cells give an empty mask (no area to inpaint).
+    ``extent`` (H, W) bool, optional: cells the sensor looked into without a trusted
+    observation (e.g. ``camera_view_cells``); they widen the hull and, being unknown, are
+    imagined. Fewer than three observed cells give an empty mask (no area to inpaint), with or
+    without ``extent``: an image with nothing in it says nothing about the view.
     """
     classes = np.asarray(classes)
     if classes.ndim != 2:
         raise ValueError(f"hull_mask expects a 2-D class grid, got shape {classes.shape}")
     observed = classes > 0
-    pts = cv2.findNonZero(observed.astype(np.uint8))
+    if extent is not None:
+        extent = np.asarray(extent)
+        if extent.shape != classes.shape or extent.dtype != np.bool_:
+            raise ValueError(f"hull_mask: extent must be a bool array of shape {classes.shape}, "
+                             f"got {extent.dtype} {extent.shape}")
+        if np.count_nonzero(observed) < 3:
+            return np.zeros(classes.shape, dtype=bool)
+        pts = cv2.findNonZero((observed | extent).astype(np.uint8))
+    else:
+        pts = cv2.findNonZero(observed.astype(np.uint8))
     filled = np.zeros(classes.shape, dtype=np.uint8)
     if pts is None or len(pts) < 3:
         return np.zeros(classes.shape, dtype=bool)

@@ -86,6 +86,11 @@ def _register_stereo(subparsers: argparse._SubParsersAction) -> None:
         "--seg-weights", type=Path, default=None,
         help="segmenter weights (default weights/segmenter.pt)",
     )  # fmt: skip
+    p.add_argument(
+        "--mask", choices=("view", "hull"), default="view",
+        help="cells to imagine: every unobserved cell of the camera's view (default, as "
+        "'imagine serve') or those inside the observed cells' hull",
+    )  # fmt: skip
     add_backend_arguments(p, "sequences")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_stereo)
@@ -95,7 +100,7 @@ def run_stereo(args: argparse.Namespace) -> int:
     from planning.results.scenes import load_frames
     from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
 
-    src = StereoSource(Path(args.root), args.labels, args.seg_weights)
+    src = StereoSource(Path(args.root), args.labels, args.seg_weights, mask=args.mask)
     backend = backend_for(args.jobs, args.ray)
     why = stereo_unavailable(src)
     if why is not None:

@@ -36,7 +36,15 @@ from typing import Literal, TypeAlias
 
 import numpy as np
 
-from perception.bev import Bev, BevConfig, camera_fov_mask, hull_mask, points_to_bev, scan_to_bev
+from perception.bev import (
+    Bev,
+    BevConfig,
+    camera_fov_mask,
+    camera_view_cells,
+    hull_mask,
+    points_to_bev,
+    scan_to_bev,
+)
 from perception.geometry import GeometryConfig, GeometryResult, apply_geometry, clean_points
 from perception.grid import DEFAULT_GRID, GridSpec
 from perception.io.calib import Calib
@@ -59,6 +67,8 @@ __all__ = [
     "GeometryBev",
     "points_to_bev_map_with_geometry",
     "stereo_to_bev",
+    "StereoMask",
+    "stereo_extent",
 ]
 
 DisparitySource: TypeAlias = (
@@ -66,6 +76,7 @@ DisparitySource: TypeAlias = (
     | np.ndarray
 )
 LabelSource: TypeAlias = np.ndarray | SegmenterLike | None
+StereoMask: TypeAlias = Literal["hull", "view"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -215,15 +226,20 @@ def points_to_bev_map(
     grid: GridSpec = DEFAULT_GRID,
     config: BevConfig = BevConfig(),
     geometry: GeometryConfig | None = None,
+    extent: np.ndarray | None = None,
 ) -> Bev:
     """Labelled points -> ``Bev``: keep the points in image_2's view (``image_size`` = (W, H)),
     bin them by the cell rule of ``perception.bev`` (highest labelled point below the ceiling)
     and mask the unknown cells inside the convex hull (``perception.bev.scan_to_bev``).
-    With ``geometry``, ``points_to_bev_map_with_geometry(...).bev``."""
+    With ``geometry``, ``points_to_bev_map_with_geometry(...).bev``. ``extent`` (H, W) bool
+    widens the hull (``perception.bev.hull_mask``; e.g. ``camera_view_cells``)."""
     if geometry is None:
-        return scan_to_bev(sem_points.xyz, sem_points.train, calib, image_size, grid, config)
+        bev = scan_to_bev(sem_points.xyz, sem_points.train, calib, image_size, grid, config)
+        if extent is None:
+            return bev
+        return Bev(classes=bev.classes, mask=hull_mask(bev.classes, extent), grid=grid)
     return points_to_bev_map_with_geometry(sem_points, calib, image_size, grid, config,
-                                           geometry).bev
+                                           geometry, extent).bev
 
 
 @dataclass(frozen=True, eq=False)
@@ -247,6 +263,7 @@ def points_to_bev_map_with_geometry(
     grid: GridSpec = DEFAULT_GRID,
     config: BevConfig = BevConfig(),
     geometry: GeometryConfig = GeometryConfig(),
+    extent: np.ndarray | None = None,
 ) -> GeometryBev:
     """``points_to_bev_map`` with geometry deciding obstacles (``perception.geometry``).
 
@@ -254,7 +271,7 @@ def points_to_bev_map_with_geometry(
     is the usual cell rule; ground and heights use the same labelled points with the same
     outlier cuts except the height ceiling ``config.z_max`` (the robot height takes its place),
     so geometry never sees a moving object the classes dropped. The hull mask is computed on
-    the combined classes (the set of observed cells does not change).
+    the combined classes (the set of observed cells does not change), widened by ``extent``.
     """
     xyz, train = sem_points.xyz, sem_points.train
     fov = camera_fov_mask(xyz, calib, image_size)
@@ -267,7 +284,7 @@ def points_to_bev_map_with_geometry(
     keep = ((train > 0) & (z >= config.z_min) & (rng2 >= config.min_range**2)
             & (rng2 <= config.max_range**2))
     result = apply_geometry(xyz[keep], train[keep], classes, grid, geometry)
-    bev = Bev(classes=result.classes, mask=hull_mask(result.classes), grid=grid)
+    bev = Bev(classes=result.classes, mask=hull_mask(result.classes, extent), grid=grid)
     return GeometryBev(bev=bev, geometry=result)
 
 
@@ -282,10 +299,32 @@ def stereo_to_bev(
     config: BevConfig = BevConfig(),
     max_depth: float = DEFAULT_MAX_DEPTH,
     geometry: GeometryConfig | None = None,
+    mask: StereoMask = "hull",
 ) -> Bev:
     """``stereo_to_points`` then ``points_to_bev_map`` with the left image's size (and
-    ``geometry``, off by default; ``perception.geometry.STEREO_GEOMETRY`` suits stereo)."""
+    ``geometry``, off by default; ``perception.geometry.STEREO_GEOMETRY`` suits stereo).
+    ``mask``: "hull" (the method's: the hull of the observed cells) or "view" (that hull
+    widened by the camera's field of view, ``stereo_extent``)."""
     pts = stereo_to_points(left, right, calib, disparity=disparity, labels=labels,
                            max_depth=max_depth)
     h, w = np.asarray(left).shape[:2]
-    return points_to_bev_map(pts, calib, (w, h), grid, config, geometry)
+    return points_to_bev_map(pts, calib, (w, h), grid, config, geometry,
+                             stereo_extent(mask, calib, (w, h), grid))
+
+
+def stereo_extent(mask: StereoMask, calib: Calib, image_size: tuple[int, int],
+                  grid: GridSpec = DEFAULT_GRID) -> np.ndarray | None:
+    """The ``extent`` of a stereo map's inpainting mask: None for "hull"; for "view" the
+    camera's field of view over the whole grid (``perception.bev.camera_view_cells``).
+
+    Why "view": a camera looks at every cell of its view, but stereo depth is trusted only to
+    ~28 m (``perception.stereo.confidence``) and only where it matches, so the hull of the
+    trusted points covers about a third of the view (9 % of the grid on the synthetic test
+    sequence, against 34 % for a lidar scan). The view's other cells are neither observed nor
+    free: they are imagined, beliefs the planner prices rather than walls (docs/RESULTS.md,
+    *Stereo: imagining the camera's whole view*)."""
+    if mask == "hull":
+        return None
+    if mask == "view":
+        return camera_view_cells(calib, image_size, grid)
+    raise ValueError(f"stereo mask must be 'hull' or 'view', got {mask!r}")

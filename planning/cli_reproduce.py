@@ -96,6 +96,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "'imagine serve --stereo-confidence': on = left-right, depth-error, range and "
                    "edge checks (default, the service's), strict = also drop pixels the "
                    "segmenter is unsure of, off = keep every disparity.")
+    p.add_argument("--stereo-mask", choices=("view", "hull"), default="view",
+                   help="Which cells of a stereo BEV are imagined, as 'imagine serve "
+                   "--stereo-mask': view = every unobserved cell of the camera's view "
+                   "(default, the service's), hull = those inside the observed cells' hull "
+                   "(the method's mask).")
     p.add_argument("--trials-on", choices=("all", "shared"), default="all",
                    help="Cells a scene's start and goal are drawn on: free on every column's "
                    "map (all, the method's; the network's argmax is one, so two networks get "
@@ -179,6 +184,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
         stereo_labels=args.stereo_labels,
         stereo_geometry=args.stereo_geometry,
         stereo_confidence=args.stereo_confidence,
+        stereo_mask=args.stereo_mask,
         trials_on=args.trials_on,
         seg_weights=Path(args.seg_weights) if args.seg_weights else None,
         test_sequences=tuple(parse_sequences(args.test_sequences, "--test-sequences")),

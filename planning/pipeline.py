@@ -35,6 +35,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from perception.bev import hull_mask
 from perception.errors import DeadlineExceeded, InputError, ModelUnavailable
 from perception.geometry import GeometryConfig
 from perception.grid import DEFAULT_GRID, GridSpec
@@ -43,12 +44,14 @@ from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
 from perception.pipeline import (
     DisparitySource,
     SemanticPoints,
+    StereoMask,
     fuse_lidar_with_image,
     lidar_to_points,
     pixel_labels,
     points_to_bev_map,
     points_to_bev_map_with_geometry,
     stereo_disparity,
+    stereo_extent,
     stereo_to_points,
 )
 from perception.segmentation.segmenter import SegmenterLike
@@ -159,6 +162,10 @@ class Models:
         left-right consistency, depth error, disparity edges); None keeps every matched
         pixel. On by default: on the synthetic test sequence it raised the segmenter map's
         obstacle accuracy and mIoU (docs/RESULTS.md, *Stereo confidence*).
+    stereo_mask: the cells a stereo map imagines: "view" (default) the camera's whole field of
+        view over the grid, "hull" the method's hull of the observed cells
+        (``perception.pipeline.stereo_extent``; docs/RESULTS.md, *Stereo: imagining the
+        camera's whole view*).
     """
 
     inpainter: Any | None = None
@@ -168,6 +175,7 @@ class Models:
     stereo: DisparitySource | None = None
     stereo_error: str | None = "not loaded"
     stereo_confidence: StereoConfidence | None = DEFAULT_CONFIDENCE
+    stereo_mask: StereoMask = "view"
     geometry: str = "auto"  # "auto" (with segmenter labels), "on" or "off"
 
 
@@ -254,17 +262,18 @@ def _segment(models: Models, rgb: np.ndarray, field_name: str, timer: Timer) -> 
 
 def _to_bev(
     sem: SemanticPoints, calib: Calib, size: tuple[int, int], grid: GridSpec, geometry: bool,
-    timer: Timer, notes: list[str] | None,
+    timer: Timer, notes: list[str] | None, extent: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Labelled points -> (classes, mask); with ``geometry`` the ground model decides
     obstacle / free where the classes disagree (``perception.geometry``), and the number of
-    such cells goes into ``notes``."""
+    such cells goes into ``notes``. ``extent`` widens the mask's hull."""
     if not geometry:
         with timer("bev"):
-            bev = points_to_bev_map(sem, calib, size, grid)
+            bev = points_to_bev_map(sem, calib, size, grid, extent=extent)
         return bev.classes, bev.mask
     with timer("bev"):
-        gb = points_to_bev_map_with_geometry(sem, calib, size, grid, geometry=GeometryConfig())
+        gb = points_to_bev_map_with_geometry(sem, calib, size, grid, geometry=GeometryConfig(),
+                                             extent=extent)
     c = gb.conflicts
     if notes is not None and (c["obstacle_to_free"] or c["free_to_obstacle"]):
         notes.append(
@@ -332,7 +341,8 @@ def build_bev(
         # Unlabelled pixels (sky, ignored classes) give no points.
         sem = stereo_to_points(inp.left, inp.right, inp.calib, disparity=disparity, labels=pixel)
     h, w = inp.left.shape[:2]
-    return _to_bev(sem, inp.calib, (w, h), grid, _use_geometry(models, segmented), timer, notes)
+    return _to_bev(sem, inp.calib, (w, h), grid, _use_geometry(models, segmented), timer, notes,
+                   stereo_extent(models.stereo_mask, inp.calib, (w, h), grid))
 
 
 def _use_geometry(models: Models, segmented: bool) -> bool:
@@ -411,22 +421,28 @@ MOSTLY_IMAGINED = 0.9
 leave 60-75 % of the hull unobserved)."""
 
 
-def input_notes(classes: np.ndarray, mask: np.ndarray) -> tuple[float | None, list[str]]:
-    """Observed share of the hull (observed / (observed + to inpaint); None without any
-    observation) and notes for degenerate but legal maps."""
+def input_notes(
+    classes: np.ndarray, mask: np.ndarray, hull: np.ndarray | None = None
+) -> tuple[float | None, list[str]]:
+    """Observed share of the cells to inpaint (observed / (observed + to inpaint); None
+    without any observation) and notes for degenerate but legal maps. ``hull`` (H, W) bool:
+    the unknown cells the 'mostly imagined' note counts (default ``mask``; a stereo map
+    imagining the camera's view passes the observed cells' own hull, so that the note means
+    the same as for a scan)."""
     observed = int(np.count_nonzero(classes))
-    hull = observed + int(np.count_nonzero(mask & (classes == 0)))
+    hull_cells = observed + int(np.count_nonzero(mask & (classes == 0)))
     notes: list[str] = []
     if observed < MIN_OBSERVED_CELLS:
         notes.append(
             f"almost nothing was observed ({observed} cells of {classes.size}): the map is a "
             "guess; check the input (calibration, labels, point count)"
         )
-    share = observed / hull if hull else None
-    if share is not None and 1 - share > MOSTLY_IMAGINED:
+    share = observed / hull_cells if hull_cells else None
+    own = hull_cells if hull is None else observed + int(np.count_nonzero(hull & (classes == 0)))
+    if share is not None and own and 1 - observed / own > MOSTLY_IMAGINED:
         notes.append(
-            f"the map is mostly imagined: {100 * (1 - share):.0f} % of the observed area's hull "
-            "was not seen"
+            f"the map is mostly imagined: {100 * (1 - observed / own):.0f} % of the observed "
+            "area's hull was not seen"
         )
     return share, notes
 
@@ -468,7 +484,9 @@ def plan(
 
     notes = list(notes or [])
     input_classes, input_mask = build_bev(inp, models, grid, timer, notes)
-    observed_share, more = input_notes(input_classes, input_mask)
+    own_hull = (hull_mask(input_classes)
+                if isinstance(inp, StereoInput) and models.stereo_mask == "view" else None)
+    observed_share, more = input_notes(input_classes, input_mask, own_hull)
     notes += more
     # An endpoint on an observed obstacle fails whatever is imagined: say so before inpainting.
     seen_obstacle = observed_obstacles(input_classes)

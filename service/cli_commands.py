@@ -106,6 +106,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "probability < 0.7) or off (IMAGINE_STEREO_CONFIDENCE)",
     )
     serve.add_argument(
+        "--stereo-mask",
+        choices=("view", "hull"),
+        help="cells a stereo map imagines: view (default) every unobserved cell of the "
+        "camera's field of view, hull only those inside the observed cells' convex hull, as "
+        "for a lidar scan (IMAGINE_STEREO_MASK)",
+    )
+    serve.add_argument(
         "--psmnet",
         type=Path,
         help="PSMNet checkpoint for --stereo psmnet (the released format); if the file is "
@@ -248,6 +255,7 @@ _SERVE_FLAGS: dict[str, tuple[str, Callable[[Any], Any]]] = {
     "runtime": ("runtime", str),
     "stereo": ("stereo", str),
     "stereo_confidence": ("stereo_confidence", str),
+    "stereo_mask": ("stereo_mask", str),
     "psmnet": ("psmnet", Path),
     "geometry": ("geometry", str),
     "psmnet_align_corners": ("psmnet_align_corners", lambda text: text == "true"),

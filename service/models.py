@@ -95,6 +95,7 @@ def load_models(settings: ServiceSettings) -> Models:
     models.segmenter, models.segmenter_error = load_segmenter(settings)
     models.stereo, models.stereo_error = load_stereo(settings)
     models.geometry = settings.geometry
+    models.stereo_mask = settings.stereo_mask
     if settings.stereo_confidence != "on":
         from perception.stereo.confidence import DEFAULT_CONFIDENCE, STRICT_LABEL_PROB
 

@@ -82,6 +82,15 @@ class ServiceSettings(BaseSettings):
             "matched pixel (perception.stereo.confidence)."
         ),
     )
+    stereo_mask: Literal["view", "hull"] = Field(
+        default="view",
+        description=(
+            "Cells a stereo map imagines: view = every unobserved cell in the camera's field "
+            "of view over the grid (stereo depth is trusted only to ~28 m, the rest of the "
+            "view is imagined); hull = only those inside the convex hull of the observed "
+            "cells, as for a lidar scan (the method's mask)."
+        ),
+    )
     psmnet: Path | None = Field(
         default=None,
         description=(

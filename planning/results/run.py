@@ -131,6 +131,7 @@ class ReproConfig:
     stereo_labels: str = "segmenter"  # "segmenter" or "oracle" (the semantic_2 ground truth)
     stereo_geometry: str = "auto"  # ground model decides obstacles: auto (segmenter labels)/on/off
     stereo_confidence: str = "on"  # reliable-pixel rule of the stereo BEVs: on (the service's), off, strict
+    stereo_mask: str = "view"  # cells a stereo BEV imagines: the camera's view (the service's) or hull
     trials_on: str = "all"  # trial cells: free on every column's map (the method's) or "shared"
     seg_weights: Path | None = None  # None: weights/segmenter.pt
     quick: bool = False
@@ -175,6 +176,8 @@ class ReproConfig:
         if self.stereo_confidence not in ("on", "off", "strict"):
             raise ValueError(f"stereo confidence must be on, off or strict, got "
                              f"{self.stereo_confidence!r}")
+        if self.stereo_mask not in ("view", "hull"):
+            raise ValueError(f"stereo mask must be view or hull, got {self.stereo_mask!r}")
         if self.stereo_labels not in ("segmenter", "oracle"):
             raise ValueError(
                 f"stereo labels must be 'segmenter' or 'oracle', got {self.stereo_labels!r}")
@@ -513,7 +516,7 @@ def _stereo_study(
     src = None if cfg.sk_root is None else StereoSource(
         Path(cfg.sk_root), cfg.stereo_labels,  # type: ignore[arg-type]
         None if cfg.seg_weights is None else Path(cfg.seg_weights), geometry,
-        cfg.stereo_confidence)  # type: ignore[arg-type]
+        cfg.stereo_confidence, cfg.stereo_mask)  # type: ignore[arg-type]
     reason = stereo_unavailable(src)
     if reason is not None or src is None:
         return {"available": False, "reason": reason}, None, None, {}
@@ -541,8 +544,13 @@ def _stereo_study(
         + {"on": ", unreliable disparities dropped (stereo confidence, the service's default)",
            "strict": ", unreliable disparities and segmenter probabilities below "
            f"{STRICT_LABEL_PROB} dropped (strict stereo confidence)",
-           "off": ", every disparity kept (no stereo confidence)"}[cfg.stereo_confidence],
+           "off": ", every disparity kept (no stereo confidence)"}[cfg.stereo_confidence]
+        + {"view": "; every unobserved cell of the camera's view imagined (the service's "
+                   "default)",
+           "hull": "; the cells inside the observed cells' hull imagined (the method's "
+                   "mask)"}[cfg.stereo_mask],
         "confidence": cfg.stereo_confidence,
+        "mask": cfg.stereo_mask,
         "labels": cfg.stereo_labels,
         "pairs": len(frames),
         "skipped": skipped,

@@ -42,6 +42,7 @@ __all__ = ["StereoSource", "stereo_unavailable", "build_stereo_pairs"]
 
 LabelMode = Literal["segmenter", "oracle"]
 ConfidenceMode = Literal["on", "off", "strict"]
+MaskMode = Literal["view", "hull"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,7 @@ class StereoSource:
     seg_weights: Path | None = None  # None: the shipped default segmenter
     geometry: bool = False  # the open3d ground model decides obstacle / free (perception.geometry)
     confidence: ConfidenceMode = "on"  # which disparity pixels become points, as in the service
+    mask: MaskMode = "view"  # the cells to imagine: the camera's view (the service's) or the hull
 
 
 def _seg_path(src: StereoSource) -> Path:
@@ -147,6 +149,11 @@ def _stereo_shard(
     if conf is not None:
         # Files written before the study had confidence carry no suffix: they are "off".
         source_key += f"+confidence:{src.confidence}"
+    if src.mask not in ("view", "hull"):
+        raise ValueError(f"stereo mask must be view or hull, got {src.mask!r}")
+    if src.mask == "view":
+        # Files written before the view mask carry no suffix: their mask is the hull.
+        source_key += "+mask:view"
     sequences: dict[str, Sequence] = {}
 
     def one(f: Frame) -> tuple[Frame | None, str | None]:
@@ -196,7 +203,7 @@ def _stereo_shard(
                                             * seq.calib.baseline, c, label_prob=prob).disparity
         bev = stereo_to_bev(left, right, seq.calib, disparity=disparity, labels=labels,
                             grid=grid, config=bev_cfg,
-                            geometry=GeometryConfig() if src.geometry else None)
+                            geometry=GeometryConfig() if src.geometry else None, mask=src.mask)
         with np.load(f.path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k in ("target", "target_world")}
         if bev.classes.shape != arrays["target"].shape:

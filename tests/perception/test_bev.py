@@ -11,6 +11,7 @@ from perception.bev import (
     BevConfig,
     GridSpec,
     camera_fov_mask,
+    camera_view_cells,
     hull_mask,
     points_to_bev,
     scan_to_bev,
@@ -190,3 +191,52 @@ def test_scan_and_voxel_rules_agree() -> None:
     from_voxels = voxels_to_bev(vox, DEFAULT_GRID, config=cfg)
     np.testing.assert_array_equal(from_points, from_voxels)
     assert np.count_nonzero(from_voxels) > 10000
+
+
+def test_camera_view_cells_is_the_horizontal_field_of_view() -> None:
+    calib = seq00_calib()
+    g = DEFAULT_GRID
+    view = camera_view_cells(calib, IMG, g)
+    assert view.shape == g.shape and view.dtype == bool
+
+    def cell(x: float, y: float) -> tuple[int, int]:
+        r, c = g.xy_to_cell(np.array([x]), np.array([y]))
+        return int(r[0]), int(c[0])
+
+    # KITTI's colour camera sees ~40 deg to each side: straight ahead and 30 deg off are in
+    # view at any range (the camera's own height, so the near ground below the image counts),
+    # 60 deg off is not.
+    for x, y in ((3.0, 0.0), (50.0, 0.0), (40.0, 40.0 * np.tan(np.radians(30))),
+                 (20.0, -20.0 * np.tan(np.radians(30)))):
+        assert view[cell(x, y)], (x, y)
+    for x, y in ((10.0, 10.0 * np.tan(np.radians(60))), (10.0, -20.0)):
+        assert not view[cell(x, y)], (x, y)
+    # The view is a wedge: it never shrinks with range, and max_range cuts it.
+    cols = view.sum(axis=0)
+    assert (np.diff(cols[5:]) >= -1).all() and cols[-1] > cols[10]
+    near = camera_view_cells(calib, IMG, g, max_range=20.0)
+    assert near.sum() < view.sum() and not (near & ~view).any()
+    assert not near[cell(30.0, 0.0)] and near[cell(15.0, 0.0)]
+    with pytest.raises(ValueError, match="max_range"):
+        camera_view_cells(calib, IMG, g, max_range=0.0)
+
+
+def test_hull_mask_extent_widens_the_hull() -> None:
+    classes = np.zeros((20, 20), np.uint8)
+    classes[2, 2] = classes[2, 6] = classes[6, 2] = ROAD
+    extent = np.zeros((20, 20), bool)
+    extent[15:18, 15:18] = True
+    plain = hull_mask(classes)
+    wide = hull_mask(classes, extent)
+    assert not (plain & ~wide).any() and wide.sum() > plain.sum()
+    assert wide[16, 16] and wide[10, 10] and not plain[16, 16]  # the extent and between
+    assert not wide[classes > 0].any()  # observed cells are never imagined
+    # An extent over observed cells adds nothing; too few observations: nothing to imagine.
+    assert (hull_mask(classes, classes > 0) == plain).all()
+    two = np.zeros((20, 20), np.uint8)
+    two[1, 1] = two[5, 5] = ROAD
+    assert not hull_mask(two, extent).any()
+    with pytest.raises(ValueError, match="extent"):
+        hull_mask(classes, extent[:10])
+    with pytest.raises(ValueError, match="extent"):
+        hull_mask(classes, extent.astype(np.uint8))

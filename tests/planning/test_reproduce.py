@@ -428,7 +428,32 @@ def test_stereo_pairs_place_the_wall_at_its_depth(tiny: tuple[Path, Path], tmp_p
     again, _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
     assert again[0].path.stat().st_mtime_ns == stamp  # reused, not rebuilt
     with np.load(frames[0].path) as z:
-        assert str(z["source_key"]) == "oracle:semantic_2+confidence:on"
+        assert str(z["source_key"]) == "oracle:semantic_2+confidence:on+mask:view"
+
+
+def test_stereo_pairs_follow_the_mask_mode(tiny: tuple[Path, Path], tmp_path: Path) -> None:
+    """"view" (the default, the service's) imagines every unobserved cell of the camera's view,
+    "hull" only those inside the observed cells' hull; same observations, and a change of
+    mode rebuilds the file."""
+    data, _ = tiny
+    sk = data.parent / "sk"
+    frame = Frame(data / "10" / "000000.npz", "10", "000000", 0.5)
+    got = {}
+    for mode in ("hull", "view"):
+        src = StereoSource(sk, labels="oracle", mask=mode)  # type: ignore[arg-type]
+        (f,), _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
+        with np.load(f.path) as z:
+            got[mode] = (z["input"], z["mask"], str(z["source_key"]), f.difficulty)
+    assert got["hull"][2] == "oracle:semantic_2+confidence:on"  # as files before the option
+    assert got["view"][2] == "oracle:semantic_2+confidence:on+mask:view"
+    assert np.array_equal(got["hull"][0], got["view"][0])
+    hull, view = got["hull"][1], got["view"][1]
+    assert not (hull & ~view).any() and view.sum() > 2 * max(hull.sum(), 1)
+    assert not (view & (got["view"][0] > 0)).any()
+    assert got["view"][3] > got["hull"][3]  # more of the map to imagine: harder
+    with pytest.raises(ValueError, match="view or hull"):
+        build_stereo_pairs(StereoSource(sk, labels="oracle", mask="all"),  # type: ignore[arg-type]
+                           [frame], tmp_path / "st2", False)
 
 
 def test_stereo_pairs_follow_the_confidence_mode(tiny: tuple[Path, Path], tmp_path: Path) -> None:
@@ -445,8 +470,8 @@ def test_stereo_pairs_follow_the_confidence_mode(tiny: tuple[Path, Path], tmp_pa
         (f,), _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
         with np.load(f.path) as z:
             seen[mode] = (z["input"] > 0, str(z["source_key"]))
-    assert seen["off"][1] == "oracle:semantic_2"
-    assert seen["on"][1] == "oracle:semantic_2+confidence:on"
+    assert seen["off"][1] == "oracle:semantic_2+mask:view"
+    assert seen["on"][1] == "oracle:semantic_2+confidence:on+mask:view"
     # Oracle labels carry no probability: strict falls back to the geometric checks.
     assert np.array_equal(seen["strict"][0], seen["on"][0])
     # The garbled columns give scattered false depths that the left-right check drops.
