@@ -91,6 +91,11 @@ def _register_stereo(subparsers: argparse._SubParsersAction) -> None:
         help="cells to imagine: every unobserved cell of the camera's view (default, as "
         "'imagine serve') or those inside the observed cells' hull",
     )  # fmt: skip
+    p.add_argument(
+        "--geometry", choices=("auto", "on", "off"), default="auto",
+        help="the ground model decides obstacle / free where it and the labels disagree: "
+        "auto (default, as 'imagine serve': with segmenter labels), on or off",
+    )  # fmt: skip
     add_backend_arguments(p, "sequences")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_stereo)
@@ -100,7 +105,9 @@ def run_stereo(args: argparse.Namespace) -> int:
     from planning.results.scenes import load_frames
     from planning.results.stereo import StereoSource, build_stereo_pairs, stereo_unavailable
 
-    src = StereoSource(Path(args.root), args.labels, args.seg_weights, mask=args.mask)
+    geometry = args.geometry == "on" or (args.geometry == "auto" and args.labels == "segmenter")
+    src = StereoSource(Path(args.root), args.labels, args.seg_weights, geometry=geometry,
+                       mask=args.mask)
     backend = backend_for(args.jobs, args.ray)
     why = stereo_unavailable(src)
     if why is not None:

@@ -496,6 +496,15 @@ def test_stereo_pairs_command_and_pooled_training(
     assert sorted(p.name for p in (out / "10").glob("*.npz")) == [
         f"{5 * i:06d}.npz" for i in range(4)
     ]
+    with np.load(out / "10" / "000000.npz") as z:  # oracle labels: geometry auto is off
+        assert str(z["source_key"]) == "oracle:semantic_2+confidence:on+mask:view"
+    rc = main(["stereo-pairs", "--pairs", str(data), "--root", str(sk), "--sequences", "10",
+               "--out", str(tmp_path / "hull"), "--labels", "oracle", "--quiet", "--mask",
+               "hull", "--geometry", "on"])  # fmt: skip
+    assert rc == 0
+    with np.load(tmp_path / "hull" / "10" / "000000.npz") as z:
+        assert str(z["source_key"]) == "oracle:semantic_2+geometry+confidence:on"
+    capsys.readouterr()
     # pooled with the lidar pairs, a sequence number splits both folders alike
     train_files, val_files = split_pairs([data, out], ["10"])
     assert len(train_files) == 2 and len(val_files) == 8
