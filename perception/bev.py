@@ -22,6 +22,7 @@ Grid layout: ``GridSpec`` (``col = floor(x / res)``, ``row = rows - 1 - floor((y
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -198,6 +199,13 @@ def camera_view_cells(
     whether the ground there is in the picture."""
     if not max_range > 0:
         raise ValueError(f"max_range must be > 0 m, got {max_range}")
+    # A service sees the same camera on every request: compute each view once (read-only).
+    return _view_cells(calib, tuple(image_size), grid, float(max_range), float(min_depth), cam)
+
+
+@functools.lru_cache(maxsize=16)
+def _view_cells(calib: Calib, image_size: tuple[int, int], grid: GridSpec, max_range: float,
+                min_depth: float, cam: int) -> np.ndarray:
     # Camera centre: P = K [R | t] with R = I for rectified cameras, so C_cam0 = -K^-1 P[:, 3].
     p = calib.P(cam)
     centre_cam0 = -np.linalg.solve(p[:, :3], p[:, 3])
@@ -209,7 +217,9 @@ def camera_view_cells(
     view = camera_fov_mask(xyz, calib, image_size, min_depth=min_depth, cam=cam)
     if np.isfinite(max_range):
         view &= np.hypot(x, y) <= max_range
-    return view.reshape(rows, cols)
+    out = view.reshape(rows, cols)
+    out.flags.writeable = False
+    return out
 
 
 def hull_mask(classes: np.ndarray, extent: np.ndarray | None = None) -> np.ndarray:
@@ -224,6 +234,7 @@ def hull_mask(classes: np.ndarray, extent: np.ndarray | None = None) -> np.ndarr
     if classes.ndim != 2:
         raise ValueError(f"hull_mask expects a 2-D class grid, got shape {classes.shape}")
     observed = classes > 0
+    pts: np.ndarray | None
     if extent is not None:
         extent = np.asarray(extent)
         if extent.shape != classes.shape or extent.dtype != np.bool_:
@@ -231,7 +242,12 @@ def hull_mask(classes: np.ndarray, extent: np.ndarray | None = None) -> np.ndarr
                              f"got {extent.dtype} {extent.shape}")
         if np.count_nonzero(observed) < 3:
             return np.zeros(classes.shape, dtype=bool)
-        pts = cv2.findNonZero((observed | extent).astype(np.uint8))
+        # The hull of a region is the hull of its outer boundary: an extent as large as a
+        # camera's view (~46,000 cells) gives a few hundred boundary points.
+        contours, _ = cv2.findContours(extent.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                       cv2.CHAIN_APPROX_SIMPLE)
+        pts = np.concatenate([np.argwhere(observed)[:, ::-1]]  # (x, y) = (col, row)
+                             + [c.reshape(-1, 2) for c in contours]).astype(np.int32)
     else:
         pts = cv2.findNonZero(observed.astype(np.uint8))
     filled = np.zeros(classes.shape, dtype=np.uint8)

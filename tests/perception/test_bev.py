@@ -240,3 +240,19 @@ def test_hull_mask_extent_widens_the_hull() -> None:
         hull_mask(classes, extent[:10])
     with pytest.raises(ValueError, match="extent"):
         hull_mask(classes, extent.astype(np.uint8))
+
+
+def test_hull_mask_extent_equals_the_hull_of_every_cell() -> None:
+    """The boundary shortcut gives the same mask as the hull of all observed and extent cells."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    view = camera_view_cells(seq00_calib(), IMG)
+    assert not view.flags.writeable  # cached, shared between calls
+    for extent in (view, rng.random((256, 256)) < 0.002, np.zeros((256, 256), bool)):
+        classes = np.zeros((256, 256), np.uint8)
+        classes[rng.integers(0, 256, 40), rng.integers(0, 256, 40)] = ROAD
+        pts = cv2.findNonZero(((classes > 0) | extent).astype(np.uint8))
+        want = np.zeros((256, 256), np.uint8)
+        cv2.fillConvexPoly(want, cv2.convexHull(pts), 1)
+        assert np.array_equal(hull_mask(classes, extent), (want > 0) & (classes == 0))
