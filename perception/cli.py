@@ -92,6 +92,11 @@ def _register_stereo(subparsers: argparse._SubParsersAction) -> None:
         "'imagine serve') or those inside the observed cells' hull",
     )  # fmt: skip
     p.add_argument(
+        "--confidence", choices=("on", "off", "strict"), default="on",
+        help="which disparities become points, as 'imagine serve --stereo-confidence': on "
+        "(default), strict (also segmenter probability < 0.7) or off (every disparity)",
+    )  # fmt: skip
+    p.add_argument(
         "--geometry", choices=("auto", "on", "off"), default="auto",
         help="the ground model decides obstacle / free where it and the labels disagree: "
         "auto (default, as 'imagine serve': with segmenter labels), on or off",
@@ -107,7 +112,7 @@ def run_stereo(args: argparse.Namespace) -> int:
 
     geometry = args.geometry == "on" or (args.geometry == "auto" and args.labels == "segmenter")
     src = StereoSource(Path(args.root), args.labels, args.seg_weights, geometry=geometry,
-                       mask=args.mask)
+                       confidence=args.confidence, mask=args.mask)
     backend = backend_for(args.jobs, args.ray)
     why = stereo_unavailable(src)
     if why is not None:

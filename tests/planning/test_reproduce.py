@@ -500,10 +500,10 @@ def test_stereo_pairs_command_and_pooled_training(
         assert str(z["source_key"]) == "oracle:semantic_2+confidence:on+mask:view"
     rc = main(["stereo-pairs", "--pairs", str(data), "--root", str(sk), "--sequences", "10",
                "--out", str(tmp_path / "hull"), "--labels", "oracle", "--quiet", "--mask",
-               "hull", "--geometry", "on"])  # fmt: skip
+               "hull", "--geometry", "on", "--confidence", "off"])  # fmt: skip
     assert rc == 0
     with np.load(tmp_path / "hull" / "10" / "000000.npz") as z:
-        assert str(z["source_key"]) == "oracle:semantic_2+geometry+confidence:on"
+        assert str(z["source_key"]) == "oracle:semantic_2+geometry"
     capsys.readouterr()
     # pooled with the lidar pairs, a sequence number splits both folders alike
     train_files, val_files = split_pairs([data, out], ["10"])
