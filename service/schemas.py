@@ -222,7 +222,8 @@ class PlanResponse(BaseModel):
         default=None,
         description=(
             "Observed cells / (observed cells + cells to inpaint): how much of the hull the "
-            "sensor saw (null when nothing was observed)."
+            "sensor saw; for stereo with stereo_mask=view the hull takes in the camera's whole "
+            "view, so the share is smaller (null when nothing was observed)."
         ),
     )
     notes: list[str] = Field(
