@@ -18,7 +18,8 @@ Measures:
   map with segmenter labels, with and without geometry deciding obstacles, with and without
   the stereo confidence mask (``perception.stereo.confidence``; the service's default);
 * goals on the visible road 20-30 m ahead planned through ``planning.pipeline.plan`` with the
-  shipped weights, geometry on (auto) and off.
+  shipped weights: the service's defaults (confidence on, geometry auto, the view mask), then
+  geometry off, strict confidence, and the hull mask.
 
     .venv/bin/python bench/real_stereo.py --frame /path/to/KITTI_2015/training --name 000046_10
 """
@@ -115,22 +116,24 @@ def main() -> None:
 
     inp = Inpainter.default(threads=2)
     print()
-    print("| goal (x, y) m | geometry auto | geometry off |")
-    print("|---|---|---|")
+    print("| goal (x, y) m | confidence on, geometry auto | on, geometry off | strict, geometry auto |"
+          " on, auto, hull mask |")
+    print("|---|---|---|---|---|")
     for goal in ((20.0, 0.0), (25.0, 0.0), (30.0, 0.0), (25.0, -3.0)):
         row = []
-        for mode in ("auto", "off"):  # stereo confidence: the default (on)
+        for conf, mode, mask in (("on", "auto", "view"), ("on", "off", "view"),
+                                 ("strict", "auto", "view"), ("on", "auto", "hull")):
             models = Models(inpainter=inp, inpainter_error=None, segmenter=seg,
                             segmenter_error=None, stereo=SgbmConfig(), stereo_error=None,
-                            geometry=mode)
+                            geometry=mode, stereo_mask=mask,  # type: ignore[arg-type]
+                            stereo_confidence=DEFAULT_CONFIDENCE if conf == "on" else strict)
             try:
                 out = plan(StereoInput(left, right, None, calib), PlanQuery(goal=goal), models,
                            G, Timer())
                 row.append(f"{out.status}, {out.length_m:.1f} m" if out.path else out.status)
             except InputError as exc:
                 row.append(f"refused ({exc.field}): {exc.reason[:60]}")
-        print(f"| {goal[0]:g}, {goal[1]:g} | {row[0]} | {row[1]} |")
-
+        print(f"| {goal[0]:g}, {goal[1]:g} | " + " | ".join(row) + " |")
 
 if __name__ == "__main__":
     main()

@@ -92,9 +92,9 @@ def _register_stereo(subparsers: argparse._SubParsersAction) -> None:
         "'imagine serve') or those inside the observed cells' hull",
     )  # fmt: skip
     p.add_argument(
-        "--confidence", choices=("on", "off", "strict"), default="on",
-        help="which disparities become points, as 'imagine serve --stereo-confidence': on "
-        "(default), strict (also segmenter probability < 0.7) or off (every disparity)",
+        "--confidence", choices=("on", "off", "strict"), default="strict",
+        help="which disparities become points, as 'imagine serve --stereo-confidence': strict "
+        "(default; also segmenter probability < 0.7), on or off (every disparity)",
     )  # fmt: skip
     p.add_argument(
         "--geometry", choices=("auto", "on", "off"), default="auto",

@@ -91,11 +91,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stereo-geometry", choices=("auto", "on", "off"), default="auto",
                    help="Let the open3d ground model decide obstacle / free where the stereo "
                    "labels disagree: auto = with segmenter labels (default), on, off.")
-    p.add_argument("--stereo-confidence", choices=("on", "off", "strict"), default="on",
+    p.add_argument("--stereo-confidence", choices=("on", "off", "strict"), default="strict",
                    help="Which disparities of the stereo study become points, as "
                    "'imagine serve --stereo-confidence': on = left-right, depth-error, range and "
-                   "edge checks (default, the service's), strict = also drop pixels the "
-                   "segmenter is unsure of, off = keep every disparity.")
+                   "edge checks, strict = also drop pixels the segmenter is unsure of (default, "
+                   "the service's), off = keep every disparity.")
     p.add_argument("--stereo-mask", choices=("view", "hull"), default="view",
                    help="Which cells of a stereo BEV are imagined, as 'imagine serve "
                    "--stereo-mask': view = every unobserved cell of the camera's view "

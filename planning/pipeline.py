@@ -56,7 +56,7 @@ from perception.pipeline import (
 )
 from perception.segmentation.segmenter import SegmenterLike
 from perception.stereo.confidence import (
-    DEFAULT_CONFIDENCE,
+    STRICT_CONFIDENCE,
     StereoConfidence,
     confident_disparity,
     segment_with_probability,
@@ -159,9 +159,11 @@ class Models:
     segmenter: ``rgb (H, W, 3) uint8 -> train ids (H, W) uint8`` (a ``Segmenter``).
     stereo: how disparity is computed, any ``perception.pipeline.stereo_disparity`` method.
     stereo_confidence: which disparity pixels become points (``perception.stereo.confidence``:
-        left-right consistency, depth error, disparity edges); None keeps every matched
-        pixel. On by default: on the synthetic test sequence it raised the segmenter map's
-        obstacle accuracy and mIoU (docs/RESULTS.md, *Stereo confidence*).
+        left-right consistency, depth error, disparity edges, and in the default strict mode
+        the segmenter's probability >= 0.7); None keeps every matched pixel. On the synthetic
+        test sequence the checks raised the segmenter map's obstacle accuracy and mIoU
+        (docs/RESULTS.md, *Stereo confidence*); with the view mask the dropped cells are
+        imagined and planning keeps its gain (*Session 8*).
     stereo_mask: the cells a stereo map imagines: "view" (default) the camera's whole field of
         view over the grid, "hull" the method's hull of the observed cells
         (``perception.pipeline.stereo_extent``; docs/RESULTS.md, *Stereo: imagining the
@@ -174,7 +176,7 @@ class Models:
     segmenter_error: str | None = "not loaded"
     stereo: DisparitySource | None = None
     stereo_error: str | None = "not loaded"
-    stereo_confidence: StereoConfidence | None = DEFAULT_CONFIDENCE
+    stereo_confidence: StereoConfidence | None = STRICT_CONFIDENCE
     stereo_mask: StereoMask = "view"
     geometry: str = "auto"  # "auto" (with segmenter labels), "on" or "off"
 

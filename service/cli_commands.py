@@ -102,8 +102,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--stereo-confidence",
         choices=("on", "off", "strict"),
         help="drop unreliable disparity pixels (left-right check, depth error, disparity "
-        "edges) so their cells stay unknown: on (default), strict (also segmenter "
-        "probability < 0.7) or off (IMAGINE_STEREO_CONFIDENCE)",
+        "edges) so their cells stay unknown: strict (default; also segmenter probability "
+        "< 0.7), on (the checks without the probability) or off (IMAGINE_STEREO_CONFIDENCE)",
     )
     serve.add_argument(
         "--stereo-mask",

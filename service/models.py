@@ -10,7 +10,6 @@ missing file, without the segmenter images sent without labels get a 422 asking 
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
 
 import numpy as np
 
@@ -96,11 +95,9 @@ def load_models(settings: ServiceSettings) -> Models:
     models.stereo, models.stereo_error = load_stereo(settings)
     models.geometry = settings.geometry
     models.stereo_mask = settings.stereo_mask
-    if settings.stereo_confidence != "on":
-        from perception.stereo.confidence import DEFAULT_CONFIDENCE, STRICT_LABEL_PROB
+    from perception.stereo.confidence import confidence_mode
 
-        models.stereo_confidence = (None if settings.stereo_confidence == "off" else replace(
-            DEFAULT_CONFIDENCE, min_label_prob=STRICT_LABEL_PROB))
+    models.stereo_confidence = confidence_mode(settings.stereo_confidence)
     for name in ("inpainter", "segmenter", "stereo"):
         err = getattr(models, f"{name}_error")
         if err:

@@ -74,12 +74,13 @@ class ServiceSettings(BaseSettings):
         description="Disparity backend: OpenCV SGBM (no weights) or PSMNet (needs --psmnet).",
     )
     stereo_confidence: Literal["on", "off", "strict"] = Field(
-        default="on",
+        default="strict",
         description=(
             "Stereo confidence: only reliable disparity pixels (left-right consistent, small "
-            "expected depth error, away from disparity edges) become map points; strict also "
-            "drops pixels the segmenter labels with probability < 0.7; off keeps every "
-            "matched pixel (perception.stereo.confidence)."
+            "expected depth error, away from disparity edges) become map points; strict (the "
+            "default) also drops pixels the segmenter labels with probability < 0.7 (client "
+            "labels carry no probability: on); off keeps every matched pixel "
+            "(perception.stereo.confidence)."
         ),
     )
     stereo_mask: Literal["view", "hull"] = Field(

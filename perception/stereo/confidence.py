@@ -50,6 +50,8 @@ __all__ = [
     "StereoConfidence",
     "DEFAULT_CONFIDENCE",
     "STRICT_LABEL_PROB",
+    "STRICT_CONFIDENCE",
+    "confidence_mode",
     "ConfidentDisparity",
     "lr_difference",
     "depth_error",
@@ -98,9 +100,26 @@ class StereoConfidence:
 
 
 DEFAULT_CONFIDENCE = StereoConfidence()
+"""The geometric checks alone (the "on" mode; the label rule off)."""
 STRICT_LABEL_PROB = 0.7
 """``min_label_prob`` of the strict setting: the smallest probability that brought the
 segmenter map (no geometry) over 92 % obstacle accuracy on the tuning sequence 13."""
+STRICT_CONFIDENCE = StereoConfidence(min_label_prob=STRICT_LABEL_PROB)
+"""The "strict" mode, the service's default since the stereo map imagines the camera's whole
+view: a pixel the segmenter is unsure of becomes an imagined cell instead of an observation
+(docs/RESULTS.md, *Session 8*)."""
+
+
+def confidence_mode(mode: str) -> StereoConfidence | None:
+    """The ``StereoConfidence`` of a named mode: "strict", "on" (geometric checks only) or
+    "off" (None: every matched pixel is kept)."""
+    if mode == "strict":
+        return STRICT_CONFIDENCE
+    if mode == "on":
+        return DEFAULT_CONFIDENCE
+    if mode == "off":
+        return None
+    raise ValueError(f"stereo confidence must be on, off or strict, got {mode!r}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -130,7 +130,7 @@ class ReproConfig:
     stereo: bool = True
     stereo_labels: str = "segmenter"  # "segmenter" or "oracle" (the semantic_2 ground truth)
     stereo_geometry: str = "auto"  # ground model decides obstacles: auto (segmenter labels)/on/off
-    stereo_confidence: str = "on"  # reliable-pixel rule of the stereo BEVs: on (the service's), off, strict
+    stereo_confidence: str = "strict"  # reliable-pixel rule of the stereo BEVs: strict (the service's), on, off
     stereo_mask: str = "view"  # cells a stereo BEV imagines: the camera's view (the service's) or hull
     trials_on: str = "all"  # trial cells: free on every column's map (the method's) or "shared"
     seg_weights: Path | None = None  # None: weights/segmenter.pt
@@ -541,9 +541,9 @@ def _stereo_study(
            else "ground-truth semantic_2 images (oracle)")
         + (", obstacles decided by the ground model where they disagree (geometry)"
            if geometry else "")
-        + {"on": ", unreliable disparities dropped (stereo confidence, the service's default)",
+        + {"on": ", unreliable disparities dropped (stereo confidence)",
            "strict": ", unreliable disparities and segmenter probabilities below "
-           f"{STRICT_LABEL_PROB} dropped (strict stereo confidence)",
+           f"{STRICT_LABEL_PROB} dropped (strict stereo confidence, the service's default)",
            "off": ", every disparity kept (no stereo confidence)"}[cfg.stereo_confidence]
         + {"view": "; every unobserved cell of the camera's view imagined (the service's "
                    "default)",

@@ -53,7 +53,7 @@ class StereoSource:
     labels: LabelMode = "segmenter"
     seg_weights: Path | None = None  # None: the shipped default segmenter
     geometry: bool = False  # the open3d ground model decides obstacle / free (perception.geometry)
-    confidence: ConfidenceMode = "on"  # which disparity pixels become points, as in the service
+    confidence: ConfidenceMode = "strict"  # which disparity pixels become points, as in the service
     mask: MaskMode = "view"  # the cells to imagine: the camera's view (the service's) or the hull
 
 
@@ -83,13 +83,9 @@ def stereo_unavailable(src: StereoSource | None) -> str | None:
 
 def _confidence(src: StereoSource) -> StereoConfidence | None:
     """The ``StereoConfidence`` of a mode, as ``imagine serve --stereo-confidence`` builds it."""
-    from perception.stereo.confidence import DEFAULT_CONFIDENCE, STRICT_LABEL_PROB
+    from perception.stereo.confidence import confidence_mode
 
-    if src.confidence == "off":
-        return None
-    if src.confidence == "strict":
-        return replace(DEFAULT_CONFIDENCE, min_label_prob=STRICT_LABEL_PROB)
-    return DEFAULT_CONFIDENCE
+    return confidence_mode(src.confidence)
 
 
 def _file_version(path: Path) -> str:

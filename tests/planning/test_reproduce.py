@@ -428,7 +428,7 @@ def test_stereo_pairs_place_the_wall_at_its_depth(tiny: tuple[Path, Path], tmp_p
     again, _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
     assert again[0].path.stat().st_mtime_ns == stamp  # reused, not rebuilt
     with np.load(frames[0].path) as z:
-        assert str(z["source_key"]) == "oracle:semantic_2+confidence:on+mask:view"
+        assert str(z["source_key"]) == "oracle:semantic_2+confidence:strict+mask:view"
 
 
 def test_stereo_pairs_follow_the_mask_mode(tiny: tuple[Path, Path], tmp_path: Path) -> None:
@@ -444,8 +444,8 @@ def test_stereo_pairs_follow_the_mask_mode(tiny: tuple[Path, Path], tmp_path: Pa
         (f,), _ = build_stereo_pairs(src, [frame], tmp_path / "st", False)
         with np.load(f.path) as z:
             got[mode] = (z["input"], z["mask"], str(z["source_key"]), f.difficulty)
-    assert got["hull"][2] == "oracle:semantic_2+confidence:on"  # as files before the option
-    assert got["view"][2] == "oracle:semantic_2+confidence:on+mask:view"
+    assert got["hull"][2] == "oracle:semantic_2+confidence:strict"  # no suffix: the old rule
+    assert got["view"][2] == "oracle:semantic_2+confidence:strict+mask:view"
     assert np.array_equal(got["hull"][0], got["view"][0])
     hull, view = got["hull"][1], got["view"][1]
     assert not (hull & ~view).any() and view.sum() > 2 * max(hull.sum(), 1)
@@ -497,7 +497,7 @@ def test_stereo_pairs_command_and_pooled_training(
         f"{5 * i:06d}.npz" for i in range(4)
     ]
     with np.load(out / "10" / "000000.npz") as z:  # oracle labels: geometry auto is off
-        assert str(z["source_key"]) == "oracle:semantic_2+confidence:on+mask:view"
+        assert str(z["source_key"]) == "oracle:semantic_2+confidence:strict+mask:view"
     rc = main(["stereo-pairs", "--pairs", str(data), "--root", str(sk), "--sequences", "10",
                "--out", str(tmp_path / "hull"), "--labels", "oracle", "--quiet", "--mask",
                "hull", "--geometry", "on", "--confidence", "off"])  # fmt: skip

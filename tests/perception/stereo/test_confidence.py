@@ -13,7 +13,10 @@ from perception.grid import DEFAULT_GRID
 from perception.io import nominal_kitti_calib
 from perception.stereo.confidence import (
     DEFAULT_CONFIDENCE,
+    STRICT_CONFIDENCE,
+    STRICT_LABEL_PROB,
     StereoConfidence,
+    confidence_mode,
     confident_disparity,
     depth_error,
     disparity_edges,
@@ -152,9 +155,17 @@ def test_pipeline_leaves_unreliable_cells_unknown() -> None:
     inp, disp = _wall_input()
     base = dict(inpainter=None, segmenter=None, stereo=lambda _l, _r: disp, stereo_error=None,
                 geometry="off")
-    on, _ = build_bev(inp, Models(**base), DEFAULT_GRID, Timer())  # default: confidence on
+    # The default (strict) with client labels: they carry no probability, so the checks of "on".
+    on, _ = build_bev(inp, Models(**base), DEFAULT_GRID, Timer())
     off, _ = build_bev(inp, Models(**base, stereo_confidence=None), DEFAULT_GRID, Timer())
-    assert Models().stereo_confidence == DEFAULT_CONFIDENCE
+    assert Models().stereo_confidence == STRICT_CONFIDENCE == confidence_mode("strict")
+    assert STRICT_CONFIDENCE.min_label_prob == STRICT_LABEL_PROB
+    assert confidence_mode("on") == DEFAULT_CONFIDENCE and confidence_mode("off") is None
+    with pytest.raises(ValueError, match="on, off or strict"):
+        confidence_mode("maybe")
+    plain, _ = build_bev(inp, Models(**base, stereo_confidence=DEFAULT_CONFIDENCE),
+                         DEFAULT_GRID, Timer())
+    assert np.array_equal(on, plain)
     assert _cells_at(off, 30, 32) > 20 and _cells_at(on, 30, 32) == 0  # the far wall: unknown
     assert _cells_at(on, 17, 19) == _cells_at(off, 17, 19) > 20  # the near wall stays
 
@@ -164,7 +175,7 @@ def test_serve_flag_sets_the_stereo_confidence() -> None:
 
     from service.cli_commands import settings_from_args
 
-    assert settings_from_args(argparse.Namespace()).stereo_confidence == "on"
-    for value in ("off", "strict"):
+    assert settings_from_args(argparse.Namespace()).stereo_confidence == "strict"
+    for value in ("off", "on"):
         ns = argparse.Namespace(stereo_confidence=value)
         assert settings_from_args(ns).stereo_confidence == value
