@@ -319,10 +319,10 @@ def stereo_extent(mask: StereoMask, calib: Calib, image_size: tuple[int, int],
 
     Why "view": a camera looks at every cell of its view, but stereo depth is trusted only to
     ~28 m (``perception.stereo.confidence``) and only where it matches, so the hull of the
-    trusted points covers about a third of the view (9 % of the grid on the synthetic test
-    sequence, against 34 % for a lidar scan). The view's other cells are neither observed nor
-    free: they are imagined, beliefs the planner prices rather than walls (docs/RESULTS.md,
-    *Stereo: imagining the camera's whole view*)."""
+    trusted points covers a quarter of the view (17 % of the grid on the synthetic test
+    sequence, the view 70 %; its mask 9 %, a lidar scan's 34 %). The view's other cells are
+    neither observed nor free: they are imagined, beliefs the planner prices rather than walls
+    (docs/RESULTS.md, *Session 8: a stereo map imagines the camera's whole view*)."""
     if mask == "hull":
         return None
     if mask == "view":

@@ -166,8 +166,8 @@ class Models:
         imagined and planning keeps its gain (*Session 8*).
     stereo_mask: the cells a stereo map imagines: "view" (default) the camera's whole field of
         view over the grid, "hull" the method's hull of the observed cells
-        (``perception.pipeline.stereo_extent``; docs/RESULTS.md, *Stereo: imagining the
-        camera's whole view*).
+        (``perception.pipeline.stereo_extent``; docs/RESULTS.md, *Session 8: a stereo map
+        imagines the camera's whole view*).
     """
 
     inpainter: Any | None = None
