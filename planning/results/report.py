@@ -196,6 +196,29 @@ def _cuts_table(overall: Mapping) -> list[str]:
     return lines + [""]
 
 
+def _ours_only_table(ours_only: Mapping | None) -> list[str]:
+    """The cuts paired on the baseline, ours and GT alone (studies run before it have none)."""
+    if not ours_only:
+        return []
+    lines = [
+        f"Paired on `{BASELINE}`, `{OURS}` and `{GT}` only: the trials these three reached, "
+        "whatever the argmax and nearest fills did (they wall off the goals they fill with "
+        "obstacles, so the trials every column reached are the shorter ones), [95% CI]:",
+        "",
+        "| start | paired trials | path steps cut | replans cut | baseline-to-GT gap closed |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for mode in ("fixed", "random", "both"):
+        a = ours_only[mode]
+        v = a["vs_baseline"][OURS]
+        lines.append(
+            f"| {mode} | {a['paired_trials']} | {fmt_ci(v['steps_cut'], 1, pct=True)} | "
+            f"{fmt_ci(v['replans_cut'], 1, pct=True)} | "
+            f"{fmt_ci(a['gap_closed'][OURS], 1, pct=True)} |"
+        )
+    return lines + [""]
+
+
 def _bucket_table(buckets: Mapping, name: str = "bucket") -> list[str]:
     cols = list(COLUMNS)
     lines = [
@@ -227,6 +250,7 @@ def _planning_md(p: Mapping, title: str, targets_title: str) -> list[str]:
         lines += _aggregate_table(p["overall"][mode], mode)
     lines += ["Relative to the baseline (`input`), paired, [95% CI]:", "",
               *_cuts_table(p["overall"]),
+              *_ours_only_table(p.get("ours_only")),
               "By difficulty bucket, path steps / replans (paired means):", "",
               *_bucket_table(p["buckets"])]
     if p.get("sequences"):

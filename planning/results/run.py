@@ -475,6 +475,17 @@ def _aggregates(cfg: ReproConfig, docs: dict[str, dict], buckets: dict[str, str]
                             {b: {m: a[m] for m in MODES} for b, a in per_bucket.items()},
                             OURS, BASELINE, Targets.for_truth(cfg.planning_truth))
     out = {"overall": overall, "buckets": per_bucket, "targets": targets}
+    # The paired means above keep only trials that every column reached. The argmax and nearest
+    # columns wall off goals that they fill with obstacles, and they do so more often the more
+    # is imagined, which shifts the common trials to short ones. Paired on the baseline, ours and
+    # GT alone, the trials depend only on the columns the trust-aware claim is about.
+    out["ours_only"] = {
+        mode: aggregate(
+            [combine_modes([docs[k]["records"][m] for m in MODES]) if mode == "both"
+             else docs[k]["records"][mode] for k in keys],
+            (BASELINE, OURS, GT), BASELINE, GT, boot=cfg.boot, seed=cfg.seed)
+        for mode in (*MODES, "both")
+    }
     seqs = sorted({_sequence_of(k) for k in keys})
     if len(seqs) > 1:  # one block per test world (the overall intervals pool them all)
         out["sequences"] = {q: agg([k for k in keys if _sequence_of(k) == q]) for q in seqs}

@@ -301,12 +301,25 @@ def test_quick_reproduce_end_to_end(tiny: tuple[Path, Path], tmp_path: Path) -> 
     agg = lid["overall"]["fixed"]
     assert agg["scenes"] == 3 and agg["columns"]["GT"]["replans"]["mean"] in (0.0, None)
     assert len(lid["targets"]) == 4
+    # Paired on the baseline, ours and GT alone: the same records, fewer columns to agree, so
+    # at least as many trials; GT's own cut is the same statistic of the same kind of means.
+    for mode in ("fixed", "random", "both"):
+        mine, every = lid["ours_only"][mode], lid["overall"][mode]
+        assert set(mine["columns"]) == {"input", "inpainted", "GT"}
+        assert mine["paired_trials"] >= every["paired_trials"]
+        want = sum(
+            int(np.all([np.asarray(rec[m][c]["outcome"]) == "reached"
+                        for c in ("input", "inpainted", "GT")], axis=0).sum())
+            for rec in records.values()
+            for m in (("fixed", "random") if mode == "both" else (mode,)))
+        assert mine["paired_trials"] == want
 
     text = docs.read_text()
     assert "keep me" in text and "also keep" in text and "stale" not in text
     assert text.count("## Reproduction") == 1
     assert "### Targets" in text and "Quick run" in text
     assert "### Planning with stereo input" in text and "### Inpainting (stereo input)" in text
+    assert text.count("Paired on `input`, `inpainted` and `GT` only") == 2  # lidar and stereo
     assert (out / "reproduction.md").read_text() in text
     for fig in ("reproduction_fig4.png", "reproduction_fig5.png"):
         assert (docs.parent / "img" / fig).stat().st_size > 0
