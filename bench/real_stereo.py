@@ -38,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from perception.errors import InputError
-from perception.geometry import OBSTACLE, UNKNOWN, GeometryConfig
+from perception.geometry import OBSTACLE, STEREO_DEFAULT_GEOMETRY, UNKNOWN
 from perception.grid import DEFAULT_GRID as G
 from perception.inpainting.infer import Inpainter
 from perception.io import nominal_kitti_calib
@@ -105,14 +105,15 @@ def main() -> None:
                 DEFAULT_CONFIDENCE if conf == "on" else strict, label_prob=prob).disparity
         pts = stereo_to_points(left, right, calib, disparity=sgbm, labels=labels)
         plain = points_to_bev_map(pts, calib, (w, h), G).classes
-        geo = points_to_bev_map_with_geometry(pts, calib, (w, h), G, geometry=GeometryConfig())
+        geo = points_to_bev_map_with_geometry(pts, calib, (w, h), G,
+                                              geometry=STEREO_DEFAULT_GEOMETRY)
         for name, classes in (("labels decide", plain),
                               ("geometry decides (auto)", geo.bev.classes)):
             both = (classes > 0) & (truth != UNKNOWN)
             agree = OBSTACLE_TRAIN[classes[both]] == (truth[both] == OBSTACLE)
             print(f"| {name} | {conf} | {int(both.sum())} | {int((classes > 0).sum())} | "
                   f"{100 * agree.mean():.1f} % |")
-        print(f"conflicts overruled by geometry (confidence {conf}): {geo.conflicts}")
+        print(f"label / geometry conflicts (confidence {conf}): {geo.conflicts}")
 
     inp = Inpainter.default(threads=2)
     print()

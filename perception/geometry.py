@@ -28,10 +28,16 @@ passes under and are ignored. A cell is
 **Combination with the semantic classes** (``combine_with_classes``). The semantic grid (the
 cell rule of ``perception.bev``) gives the class; geometry gives obstacle / free where the two
 disagree. Cells that geometry calls ``UNKNOWN`` and cells without a class keep their class
-(geometry never adds or removes observed cells, so the inpaint mask is unchanged):
+(geometry never adds observed cells; it removes some only with ``ground_only_obstacle=
+"unknown"``):
 
 * class is an obstacle, geometry says ``FREE`` (only ground-height points: a label bled onto
-  the road, a crown the robot drives under) -> the most common free class
+  the road, a crown the robot drives under, or the foot of a wall, a low shrub or a thin pole
+  whose stereo points fell to the ground) -> with ``ground_only_obstacle="unknown"`` the cell
+  is left unobserved (class 0): neither side is trusted, and the inpainting network imagines
+  it (``STEREO_DEFAULT_GEOMETRY``, the stereo path's setting: on the synthetic test sequence
+  these cells are right about half the time either way). With ``"free"`` (the default,
+  lidar) geometry wins: the most common free class
   (``perception.labels.FREE_TRAIN``) among the cell's ground-height points
   (``h <= obstacle_height_m``); if none of them carries a free class, the class of the
   nearest cell of the semantic grid holding a free class (scipy's Euclidean distance
@@ -42,7 +48,8 @@ disagree. Cells that geometry calls ``UNKNOWN`` and cells without a class keep t
   ``default_obstacle_class`` (building, 13: SemanticKITTI's ``other-structure`` already maps
   there, so it is the project's "some static structure" class).
 
-Both counts are returned (``Conflicts``).
+The counts are returned (``Conflicts``). A cell left unknown leaves the observed set, so
+the hull mask is computed on the combined classes.
 
 **Stereo cleaning** (``clean_points``): open3d voxel down-sampling (one point per voxel at the
 centroid, labelled by a vote of the original points open3d traces for the voxel),
@@ -64,6 +71,7 @@ from perception.labels import FREE_TRAIN, NUM_TRAIN, OBSTACLE_TRAIN
 __all__ = [
     "GeometryConfig",
     "STEREO_GEOMETRY",
+    "STEREO_DEFAULT_GEOMETRY",
     "GroundModel",
     "Conflicts",
     "GeometryResult",
@@ -81,6 +89,9 @@ __all__ = [
 
 UNKNOWN, FREE, OBSTACLE = 0, 1, 2
 """Values of the (H, W) uint8 geometric state grid."""
+
+GROUND_ONLY_OBSTACLE: tuple[str, ...] = ("free", "unknown")
+"""Choices of ``GeometryConfig.ground_only_obstacle``."""
 
 _Z_QUANTUM = 1e-3  # metres; heights are compared at this resolution when packed with a class
 _CLASS_BITS = 5  # train ids 0..19 fit in 5 bits
@@ -121,6 +132,9 @@ class GeometryConfig:
     """Obstacle class when a cell's obstacle points carry none (building / other-structure)."""
     seed: int = 0
     """Seed of RANSAC and of its input subsample."""
+    ground_only_obstacle: str = "free"
+    """A cell whose class is an obstacle but whose points all lie at ground height: "free"
+    (geometry wins: a free class) or "unknown" (left unobserved, for the network to imagine)."""
     clean: bool = False
     """Run ``clean_points`` (voxel down-sampling + statistical outlier removal) first."""
     voxel_size_m: float = 0.1
@@ -146,6 +160,9 @@ class GeometryConfig:
         if not (FREE_TRAIN[self.default_free_class] and OBSTACLE_TRAIN[self.default_obstacle_class]):
             raise ValueError("GeometryConfig: default_free_class must be a free class and "
                              "default_obstacle_class an obstacle class")
+        if self.ground_only_obstacle not in GROUND_ONLY_OBSTACLE:
+            raise ValueError(f"GeometryConfig.ground_only_obstacle must be one of "
+                             f"{', '.join(GROUND_ONLY_OBSTACLE)}, got {self.ground_only_obstacle!r}")
         if self.voxel_size_m < 0 or self.outlier_neighbors < 0 or self.outlier_std_ratio <= 0:
             raise ValueError("GeometryConfig: voxel_size_m, outlier_neighbors >= 0, "
                              "outlier_std_ratio > 0")
@@ -153,6 +170,13 @@ class GeometryConfig:
 
 STEREO_GEOMETRY = GeometryConfig(min_obstacle_points=2, distance_threshold_m=0.15, clean=True)
 """A starting point for stereo clouds: cleaned first, noisier ground, two points per obstacle."""
+
+STEREO_DEFAULT_GEOMETRY = GeometryConfig(ground_only_obstacle="unknown")
+"""What the stereo path uses (service, ``imagine reproduce``, ``imagine stereo-pairs``,
+``imagine eval-stereo --geometry``): no cleaning (~1 s a frame), and a cell labelled obstacle
+with only ground-height points stays unknown (on the synthetic test sequence, strict
+confidence: own-cell mIoU 27.0 -> 30.7, obstacle accuracy 92.4 -> 96.9 %, 8 % fewer cells;
+docs/RESULTS.md, *Session 9*)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,10 +218,12 @@ class Conflicts:
     """Class said obstacle, geometry free: given a free class."""
     free_to_obstacle: int = 0
     """Class said free, geometry obstacle: given an obstacle class."""
+    obstacle_to_unknown: int = 0
+    """Class said obstacle, geometry free, ``ground_only_obstacle="unknown"``: left unknown."""
 
     @property
     def total(self) -> int:
-        return self.obstacle_to_free + self.free_to_obstacle
+        return self.obstacle_to_free + self.free_to_obstacle + self.obstacle_to_unknown
 
 
 @dataclass(frozen=True, eq=False)
@@ -410,6 +436,12 @@ def combine_with_classes(
     flat = _cell_index(pts, grid)
     n = grid.rows * grid.cols
 
+    if config.ground_only_obstacle == "unknown":
+        out[to_free] = 0
+        dropped, to_free = to_free, np.zeros_like(to_free)
+    else:
+        dropped = np.zeros_like(to_free)
+
     if to_free.any():
         ground_pts = (flat >= 0) & (h <= config.obstacle_height_m) & FREE_TRAIN[train]
         votes = np.bincount(flat[ground_pts] * NUM_TRAIN + train[ground_pts],
@@ -437,7 +469,7 @@ def combine_with_classes(
                         config.default_obstacle_class).astype(np.uint8).reshape(grid.shape)
         out[to_obst] = fill[to_obst]
 
-    return out, Conflicts(int(to_free.sum()), int(to_obst.sum()))
+    return out, Conflicts(int(to_free.sum()), int(to_obst.sum()), int(dropped.sum()))
 
 
 def clean_points(

@@ -253,7 +253,8 @@ class GeometryBev:
     @property
     def conflicts(self) -> dict[str, int]:
         c = self.geometry.conflicts
-        return {"obstacle_to_free": c.obstacle_to_free, "free_to_obstacle": c.free_to_obstacle}
+        return {"obstacle_to_free": c.obstacle_to_free, "free_to_obstacle": c.free_to_obstacle,
+                "obstacle_to_unknown": c.obstacle_to_unknown}
 
 
 def points_to_bev_map_with_geometry(
@@ -302,7 +303,8 @@ def stereo_to_bev(
     mask: StereoMask = "hull",
 ) -> Bev:
     """``stereo_to_points`` then ``points_to_bev_map`` with the left image's size (and
-    ``geometry``, off by default; ``perception.geometry.STEREO_GEOMETRY`` suits stereo).
+    ``geometry``, off by default; ``perception.geometry.STEREO_DEFAULT_GEOMETRY`` is what the
+    service uses for stereo).
     ``mask``: "hull" (the method's: the hull of the observed cells) or "view" (that hull
     widened by the camera's field of view, ``stereo_extent``)."""
     pts = stereo_to_points(left, right, calib, disparity=disparity, labels=labels,

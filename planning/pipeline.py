@@ -37,7 +37,7 @@ import numpy as np
 
 from perception.bev import hull_mask
 from perception.errors import DeadlineExceeded, InputError, ModelUnavailable
-from perception.geometry import GeometryConfig
+from perception.geometry import STEREO_DEFAULT_GEOMETRY, GeometryConfig
 from perception.grid import DEFAULT_GRID, GridSpec
 from perception.io import Calib
 from perception.labels import OBSTACLE_TRAIN, TRAIN_NAMES
@@ -263,27 +263,41 @@ def _segment(models: Models, rgb: np.ndarray, field_name: str, timer: Timer) -> 
 
 
 def _to_bev(
-    sem: SemanticPoints, calib: Calib, size: tuple[int, int], grid: GridSpec, geometry: bool,
-    timer: Timer, notes: list[str] | None, extent: np.ndarray | None = None,
+    sem: SemanticPoints, calib: Calib, size: tuple[int, int], grid: GridSpec,
+    geometry: GeometryConfig | None, timer: Timer, notes: list[str] | None,
+    extent: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Labelled points -> (classes, mask); with ``geometry`` the ground model decides
     obstacle / free where the classes disagree (``perception.geometry``), and the number of
     such cells goes into ``notes``. ``extent`` widens the mask's hull."""
-    if not geometry:
+    if geometry is None:
         with timer("bev"):
             bev = points_to_bev_map(sem, calib, size, grid, extent=extent)
         return bev.classes, bev.mask
     with timer("bev"):
-        gb = points_to_bev_map_with_geometry(sem, calib, size, grid, geometry=GeometryConfig(),
+        gb = points_to_bev_map_with_geometry(sem, calib, size, grid, geometry=geometry,
                                              extent=extent)
-    c = gb.conflicts
-    if notes is not None and (c["obstacle_to_free"] or c["free_to_obstacle"]):
-        notes.append(
-            f"geometry overruled the labels on {c['obstacle_to_free']} cell(s) labelled as "
-            f"obstacles with only ground-height points (now free) and {c['free_to_obstacle']} "
-            "labelled free with points standing above the ground (now obstacles)"
-        )
+    if notes is not None:
+        notes += conflict_notes(gb.conflicts)
     return gb.bev.classes, gb.bev.mask
+
+
+def conflict_notes(conflicts: dict[str, int]) -> list[str]:
+    """The response notes for ``GeometryBev.conflicts`` (none when labels and geometry
+    agreed everywhere)."""
+    parts = []
+    if conflicts["obstacle_to_free"]:
+        parts.append(f"{conflicts['obstacle_to_free']} cell(s) labelled as obstacles with only "
+                     "ground-height points (now free)")
+    if conflicts["obstacle_to_unknown"]:
+        parts.append(f"{conflicts['obstacle_to_unknown']} cell(s) labelled as obstacles with "
+                     "only ground-height points (now unknown, left to the inpainting network)")
+    if conflicts["free_to_obstacle"]:
+        parts.append(f"{conflicts['free_to_obstacle']} cell(s) labelled free with points "
+                     "standing above the ground (now obstacles)")
+    if not parts:
+        return []
+    return ["labels and geometry disagreed on " + "; ".join(parts)]
 
 
 def build_bev(
@@ -312,7 +326,8 @@ def build_bev(
                 train = fuse_lidar_with_image(inp.points, pixel, inp.calib)
         sem = lidar_to_points(inp.points, train)
         return _to_bev(sem, inp.calib, inp.image_size, grid,
-                       _use_geometry(models, segmented), timer, notes)
+                       GeometryConfig() if _use_geometry(models, segmented) else None, timer,
+                       notes)
     # Stereo: disparity -> labelled points in the velodyne frame -> BEV.
     if models.stereo is None:
         raise ModelUnavailable(
@@ -343,8 +358,9 @@ def build_bev(
         # Unlabelled pixels (sky, ignored classes) give no points.
         sem = stereo_to_points(inp.left, inp.right, inp.calib, disparity=disparity, labels=pixel)
     h, w = inp.left.shape[:2]
-    return _to_bev(sem, inp.calib, (w, h), grid, _use_geometry(models, segmented), timer, notes,
-                   stereo_extent(models.stereo_mask, inp.calib, (w, h), grid))
+    return _to_bev(sem, inp.calib, (w, h), grid,
+                   STEREO_DEFAULT_GEOMETRY if _use_geometry(models, segmented) else None, timer,
+                   notes, stereo_extent(models.stereo_mask, inp.calib, (w, h), grid))
 
 
 def _use_geometry(models: Models, segmented: bool) -> bool:

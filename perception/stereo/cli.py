@@ -85,14 +85,14 @@ def run_eval_stereo(args: argparse.Namespace) -> int:
            else Segmenter.default(args.device))
     psm = (load_psmnet(args.psmnet, align_corners=args.psmnet_align_corners == "true",
                        device=args.device) if args.psmnet else None)
-    from perception.geometry import GeometryConfig
+    from perception.geometry import STEREO_DEFAULT_GEOMETRY
     from perception.stereo.confidence import StereoConfidence
 
     confidence = (StereoConfidence(min_label_prob=args.label_prob)
                   if args.stereo_confidence == "on" else None)
     ev = evaluate_stereo(args.data, sequences, seg, sgbm=SgbmConfig(), psmnet=psm,
                          max_frames=args.max_frames, progress=not args.no_progress,
-                         geometry=GeometryConfig() if args.geometry else None,
+                         geometry=STEREO_DEFAULT_GEOMETRY if args.geometry else None,
                          confidence=confidence)
     result = ev.to_dict()
     result["sequences"] = sequences

@@ -120,7 +120,7 @@ def _stereo_shard(
 ) -> list[tuple[Frame | None, str | None]]:
     """One shard of ``build_stereo_pairs``: per frame (its stereo frame, None) or (None, why
     it was skipped), ``progress(1)`` after each."""
-    from perception.geometry import GeometryConfig
+    from perception.geometry import STEREO_DEFAULT_GEOMETRY
     from perception.io import Sequence, read_image
     from perception.pipeline import DisparitySource, LabelSource, stereo_to_bev
     from perception.stereo.confidence import confident_disparity, segment_with_probability
@@ -138,7 +138,9 @@ def _stereo_shard(
     else:
         raise ValueError(f"stereo labels must be 'segmenter' or 'oracle', got {src.labels!r}")
     if src.geometry:
-        source_key += "+geometry"
+        # Since session 9 a ground-only obstacle cell stays unknown (STEREO_DEFAULT_GEOMETRY):
+        # pairs built by the earlier rule ("+geometry") are rebuilt.
+        source_key += "+geometry:ground-unknown"
     if src.confidence not in ("on", "off", "strict"):
         raise ValueError(f"stereo confidence must be on, off or strict, got {src.confidence!r}")
     conf = _confidence(src)
@@ -199,7 +201,8 @@ def _stereo_shard(
                                             * seq.calib.baseline, c, label_prob=prob).disparity
         bev = stereo_to_bev(left, right, seq.calib, disparity=disparity, labels=labels,
                             grid=grid, config=bev_cfg,
-                            geometry=GeometryConfig() if src.geometry else None, mask=src.mask)
+                            geometry=STEREO_DEFAULT_GEOMETRY if src.geometry else None,
+                            mask=src.mask)
         with np.load(f.path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k in ("target", "target_world")}
         if bev.classes.shape != arrays["target"].shape:

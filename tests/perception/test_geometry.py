@@ -9,6 +9,7 @@ from perception.bev import points_to_bev, scan_to_bev
 from perception.geometry import (
     FREE,
     OBSTACLE,
+    STEREO_DEFAULT_GEOMETRY,
     UNKNOWN,
     GeometryConfig,
     apply_geometry,
@@ -245,9 +246,40 @@ def test_pipeline_geometry_is_off_by_default_and_returns_conflicts():
     assert (plain.classes == CAR).sum() == 100
 
     out = points_to_bev_map_with_geometry(sem, calib, size, geometry=GeometryConfig())
-    assert out.conflicts == {"obstacle_to_free": 100, "free_to_obstacle": 0}
+    assert out.conflicts == {"obstacle_to_free": 100, "free_to_obstacle": 0,
+                             "obstacle_to_unknown": 0}
     assert not (out.bev.classes == CAR).any()
     np.testing.assert_array_equal(out.bev.observed, plain.observed)
     np.testing.assert_array_equal(out.bev.mask, plain.mask)
     via_option = points_to_bev_map(sem, calib, size, geometry=GeometryConfig())
     np.testing.assert_array_equal(via_option.classes, out.bev.classes)
+
+    # The stereo path's rule: the same cells stay unknown and join the inpainting mask.
+    st = points_to_bev_map_with_geometry(sem, calib, size, geometry=STEREO_DEFAULT_GEOMETRY)
+    assert st.conflicts == {"obstacle_to_free": 0, "free_to_obstacle": 0,
+                            "obstacle_to_unknown": 100}
+    bad = plain.classes == CAR
+    assert (st.bev.classes[bad] == 0).all() and st.bev.mask[bad].all()
+    np.testing.assert_array_equal(st.bev.classes[~bad], out.bev.classes[~bad])
+
+
+def test_ground_only_obstacle_unknown_keeps_the_other_rule():
+    # The mislabelled patch and the missed box of the test above, with the stereo rule: the
+    # patch is left unknown, the box still becomes an obstacle (geometry never hides one).
+    ground = ground_cloud(flat)
+    patch = ((ground[:, 0] >= 15.0) & (ground[:, 0] < 17.0) & (ground[:, 1] >= -3.0)
+             & (ground[:, 1] < -1.0))
+    box = box_cloud(*BOX, GROUND_Z, GROUND_Z + 1.0)
+    xyz = np.concatenate([ground, box])
+    train = np.r_[np.where(patch, CAR, ROAD), np.full(len(box), ROAD)].astype(np.uint8)
+    semantic = points_to_bev(xyz, train)
+    res = apply_geometry(xyz, train, semantic, config=STEREO_DEFAULT_GEOMETRY)
+    bad = semantic == CAR
+    assert (res.classes[bad] == 0).all()
+    assert res.conflicts.obstacle_to_unknown == 100 and res.conflicts.obstacle_to_free == 0
+    missed = (semantic == ROAD) & (res.state == OBSTACLE)
+    assert missed.sum() >= footprint(*BOX).sum()
+    assert (res.classes[missed] == BUILDING).all()
+    assert res.conflicts.total == 100 + int(missed.sum())
+    with pytest.raises(ValueError, match="ground_only_obstacle"):
+        GeometryConfig(ground_only_obstacle="obstacle")

@@ -516,7 +516,7 @@ def test_stereo_pairs_command_and_pooled_training(
                "hull", "--geometry", "on", "--confidence", "off"])  # fmt: skip
     assert rc == 0
     with np.load(tmp_path / "hull" / "10" / "000000.npz") as z:
-        assert str(z["source_key"]) == "oracle:semantic_2+geometry"
+        assert str(z["source_key"]) == "oracle:semantic_2+geometry:ground-unknown"
     capsys.readouterr()
     # pooled with the lidar pairs, a sequence number splits both folders alike
     train_files, val_files = split_pairs([data, out], ["10"])

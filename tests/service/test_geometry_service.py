@@ -43,8 +43,10 @@ def test_ground_labelled_car_is_free_with_geometry(geometry: str) -> None:
         return
     out = plan(_input(), query, models, G, Timer())
     assert out.path is not None
-    note = next(n for n in out.notes if n.startswith("geometry overruled"))
-    assert int(note.split(" on ")[1].split(" ")[0]) > 1000  # thousands of road cells freed
+    note = next(n for n in out.notes if n.startswith("labels and geometry disagreed"))
+    # Lidar keeps geometry's verdict: thousands of road cells freed.
+    assert "(now free)" in note and "now unknown" not in note
+    assert int(note.split(" on ")[1].split(" ")[0]) > 1000
     # The wall at x = 25 m (points standing up to 2.2 m) stays an obstacle.
     r, c = G.xy_to_cell(np.array(25.1), np.array(3.5))
     assert out.occupied[int(r), int(c)]

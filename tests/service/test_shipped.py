@@ -54,7 +54,9 @@ def test_shipped_samples_plan(shipped: TestClient) -> None:
     body = segmented.json()
     assert segmented.status_code == 200 and body["status"] == "ok", segmented.text
     assert body["timings_ms"]["segmentation"] > 0
-    assert any(n.startswith("geometry overruled") for n in body["notes"])
+    # Stereo: cells labelled obstacle with only ground-height points are left unknown.
+    note = next(n for n in body["notes"] if n.startswith("labels and geometry disagreed"))
+    assert "(now unknown, left to the inpainting network)" in note
     bev = shipped.post("/plan", files={"bev": _file("bev.png")}, data={"goal": "30,0",
                                                                        "format": "png"})
     assert bev.status_code == 200 and bev.headers["content-type"] == "image/png"
