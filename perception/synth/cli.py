@@ -20,6 +20,16 @@ DEFAULT_PRESET = "mixed"
 DEFAULT_SEED = 0
 DEFAULT_STEREO = True
 DEFAULT_AZIMUTH_STEPS = 2048
+# World v3.1 (session 9): beams that meet vegetation return from inside it (docs/DATA.md,
+# *Porous foliage*) in the world-v3 presets; the v2 presets keep solid crowns so their stored
+# worlds regenerate unchanged.
+V3_PRESETS: tuple[str, ...] = ("rural", "village", "town", "mixed")
+V3_POROUS_FOLIAGE_M = 1.0
+
+
+def default_porous_foliage(preset: str) -> float:
+    """``--porous-foliage`` when it is not given: 1.0 m for the world-v3 presets, else 0."""
+    return V3_POROUS_FOLIAGE_M if preset in V3_PRESETS else 0.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -64,6 +74,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--azimuth-steps", type=int, default=DEFAULT_AZIMUTH_STEPS,
         help=f"lidar firings per laser per turn (default {DEFAULT_AZIMUTH_STEPS}; the HDL-64E has ~2048)",
     )  # fmt: skip
+    p.add_argument(
+        "--porous-foliage", type=float, default=None, metavar="M",
+        help="mean depth (m) inside vegetation at which a lidar beam that meets it returns "
+        f"(default {V3_POROUS_FOLIAGE_M:g} for the world-v3 presets, world v3.1; 0 for the v2 "
+        "presets: solid crowns)",
+    )  # fmt: skip
     add_backend_arguments(
         p, "sequences (frame ranges of them when there are fewer sequences than workers)"
     )
@@ -80,6 +96,10 @@ def run_synth(args: argparse.Namespace) -> int:
     backend = backend_for(args.jobs, args.ray)
     if args.azimuth_steps < 16:
         raise ValueError(f"--azimuth-steps must be >= 16, got {args.azimuth_steps}")
+    porous = (default_porous_foliage(args.preset) if args.porous_foliage is None
+              else args.porous_foliage)
+    if not porous >= 0:
+        raise ValueError(f"--porous-foliage must be >= 0 metres, got {args.porous_foliage}")
     if args.out.exists() and not args.out.is_dir():
         raise NotADirectoryError(f"--out {args.out} exists and is not a folder")
     cfg = SynthConfig(
@@ -87,7 +107,8 @@ def run_synth(args: argparse.Namespace) -> int:
         preset=args.preset,
         seed=args.seed,
         stereo=args.stereo,
-        lidar=dataclasses.replace(SynthConfig().lidar, azimuth_steps=args.azimuth_steps),
+        lidar=dataclasses.replace(SynthConfig().lidar, azimuth_steps=args.azimuth_steps,
+                                  porous_vegetation_m=porous),
     )
     reports = generate(args.out, cfg, seqs, show_progress=not args.quiet, backend=backend)
     for r in reports:

@@ -206,7 +206,11 @@ PRESETS: dict[str, WorldConfig] = {
     ),  # fmt: skip
     # --- World v3: streets that look like real ones (oblique junctions, bends, narrow roads
     # without parking lanes, thickets at the road edge, meadows, houses near the road) and a
-    # drive that is not on the lane's axis.
+    # drive that is not on the lane's axis. v3.1 (session 9): more woods and fewer meadows in
+    # rural, roadside thickets and houses nearer the road in village, narrower streets with
+    # attached houses at the kerb and more parked cars in town, tuned with bench/realism.py
+    # against the real maps' obstacle share (docs/DATA.md, *World v3.1*); the data sets also
+    # turn porous foliage on (imagine synth --porous-foliage).
     # Country roads: a single narrow carriageway through hedgerows, woods and meadows, with
     # scattered houses and farms.
     "rural": WorldConfig(
@@ -215,8 +219,8 @@ PRESETS: dict[str, WorldConfig] = {
         four_lane_prob=0.0, parking_prob=0.0, sidewalk_prob=0.08, sidewalk_width_m=(1.0, 1.6),
         verge_prob=0.5, verge_width_m=(0.3, 1.5), corner_radius_m=5.0, curb_height_m=0.08,
         parcel_width_m=(14.0, 30.0), setback_m=(2.0, 12.0), building_depth_m=(8.0, 14.0),
-        building_height_m=(4.0, 8.0), building_prob=0.5, park_prob=0.03, wood_prob=0.25,
-        lot_prob=0.01, paved_yard_prob=0.05, meadow_prob=0.35, backland_wood_prob=0.6,
+        building_height_m=(4.0, 8.0), building_prob=0.5, park_prob=0.03, wood_prob=0.4,
+        lot_prob=0.01, paved_yard_prob=0.05, meadow_prob=0.15, backland_wood_prob=0.6,
         street_tree_prob=0.25, hedge_prob=0.6, front_fence_prob=0.2, side_fence_prob=0.6,
         parked_car_rate=0.3, driveway_car_prob=0.5, bicycle_rate=0.002, person_rate=0.002,
         pole_spacing_m=(35.0, 60.0), sign_prob=0.4, roadside_veg_prob=0.85,
@@ -229,20 +233,20 @@ PRESETS: dict[str, WorldConfig] = {
         curve_frac=0.12, s_curve_prob=0.25, culdesac_prob=0.15, lane_width_m=(2.0, 2.5),
         four_lane_prob=0.0, parking_prob=0.05, sidewalk_prob=0.45, sidewalk_width_m=(1.2, 2.0),
         verge_prob=0.4, verge_width_m=(0.5, 2.0), corner_radius_m=5.0, curb_height_m=0.1,
-        parcel_width_m=(11.0, 20.0), setback_m=(0.5, 5.0), building_height_m=(5.0, 10.0),
-        building_prob=0.85, attached_prob=0.15, park_prob=0.05, wood_prob=0.1, meadow_prob=0.12,
+        parcel_width_m=(11.0, 20.0), setback_m=(0.0, 3.0), building_height_m=(5.0, 10.0),
+        building_prob=0.85, attached_prob=0.15, park_prob=0.05, wood_prob=0.25, meadow_prob=0.05,
         hedge_prob=0.7, street_tree_prob=0.4, parked_car_rate=0.4, driveway_car_prob=0.5,
-        roadside_veg_prob=0.6, roadside_veg_depth_m=(2.0, 6.0), wander_m=0.4,
+        roadside_veg_prob=0.85, roadside_veg_depth_m=(2.0, 6.0), wander_m=0.4,
     ),  # fmt: skip
     # Small towns: denser, two-lane streets with sidewalks, some parking, a few thickets.
     "town": WorldConfig(
         name="town", layout="organic", block_m=(70.0, 100.0), drop_prob=0.15, curve_prob=0.35,
-        curve_frac=0.1, s_curve_prob=0.2, culdesac_prob=0.1, lane_width_m=(2.4, 3.0),
-        four_lane_prob=0.05, parking_prob=0.2, sidewalk_prob=0.9, sidewalk_width_m=(1.5, 2.5),
-        verge_prob=0.4, verge_width_m=(0.5, 2.0), corner_radius_m=5.0, curb_height_m=0.13,
-        parcel_width_m=(10.0, 18.0), setback_m=(1.0, 5.0), building_height_m=(6.0, 15.0),
-        building_prob=0.9, attached_prob=0.4, park_prob=0.05, wood_prob=0.05, meadow_prob=0.03,
-        hedge_prob=0.5, street_tree_prob=0.5, parked_car_rate=0.5, roadside_veg_prob=0.4,
+        curve_frac=0.1, s_curve_prob=0.2, culdesac_prob=0.1, lane_width_m=(2.2, 2.7),
+        four_lane_prob=0.0, parking_prob=0.35, sidewalk_prob=0.6, sidewalk_width_m=(1.2, 1.8),
+        verge_prob=0.1, verge_width_m=(0.5, 2.0), corner_radius_m=5.0, curb_height_m=0.13,
+        parcel_width_m=(10.0, 18.0), setback_m=(0.0, 2.0), building_height_m=(6.0, 15.0),
+        building_prob=0.9, attached_prob=0.7, park_prob=0.05, wood_prob=0.05, meadow_prob=0.03,
+        hedge_prob=0.8, street_tree_prob=0.5, parked_car_rate=0.8, roadside_veg_prob=0.7,
         wander_m=0.35,
     ),  # fmt: skip
 }

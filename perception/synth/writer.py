@@ -289,14 +289,27 @@ def _read_manifest_json(path: Path) -> dict[str, Any]:
     return m
 
 
+def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """Dotted paths of the keys whose values differ between two JSON objects."""
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return [] if old == new else [prefix or "(value)"]
+    out: list[str] = []
+    for k in sorted(set(old) | set(new)):
+        out += _differences(old.get(k), new.get(k), f"{prefix}.{k}" if prefix else str(k))
+    return out
+
+
 def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
     if path.is_file():
         old = _read_manifest_json(path)
         if old != manifest:
-            diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
+            diff = ", ".join(_differences(old, manifest))
+            hint = (" (world v3.1 turned porous foliage on in the v3 presets and retuned them: "
+                    "a v3 folder written before it resumes only with the code of its time)"
+                    if "config.lidar.porous_vegetation_m" in diff else "")
             raise ValueError(
-                f"{path}: this sequence was generated with other settings ({', '.join(diff)}); "
-                "use the same options or another --out"
+                f"{path}: this sequence was generated with other settings ({diff}); "
+                f"use the same options or another --out{hint}"
             )
     else:
         atomic_write_text(path, json.dumps(manifest, indent=2) + "\n")

@@ -34,6 +34,8 @@ from perception.synth.lidar import LidarConfig, MeshScene, simulate_scan
 from perception.synth.stereo import StereoConfig, kitti_calib, render_stereo
 from perception.synth.voxels import VoxelGTConfig, to_world_scan, voxel_ground_truth, window_frames
 from perception.synth.writer import (
+    MIXED_CYCLE,
+    MIXED_V2_CYCLE,
     SynthConfig,
     generate,
     generate_sequence,
@@ -188,9 +190,13 @@ def test_resume_rewrites_only_what_is_missing(tmp_path: Path, written: Path) -> 
         again.stereo_written,
         again.bev_written,
     ) == (0, 0, 0, 0)
-    # other settings in the same folder are refused, naming the manifest
-    with pytest.raises(ValueError, match="synth.json"):
+    # other settings in the same folder are refused, naming the manifest and the setting
+    with pytest.raises(ValueError, match=r"synth.json.*config\.seed"):
         generate_sequence(out, 4, dataclasses.replace(CFG, seed=9), make_world=toy_world)
+    porous = dataclasses.replace(CFG, lidar=dataclasses.replace(CFG.lidar,
+                                                                porous_vegetation_m=1.0))
+    with pytest.raises(ValueError, match=r"config\.lidar\.porous_vegetation_m.*world v3\.1"):
+        generate_sequence(out, 4, porous, make_world=toy_world)
 
 
 def test_parallel_jobs_match_serial(tmp_path: Path) -> None:
@@ -363,6 +369,25 @@ def test_cli_defaults_match_the_writer() -> None:
     assert cfg.seed == synth_cli.DEFAULT_SEED
     assert cfg.stereo == synth_cli.DEFAULT_STEREO
     assert cfg.lidar.azimuth_steps == synth_cli.DEFAULT_AZIMUTH_STEPS
+    # World v3.1: porous foliage in the v3 presets only (the writer's own default is solid).
+    assert set(synth_cli.V3_PRESETS) == {*MIXED_CYCLE, "mixed"}
+    assert cfg.lidar.porous_vegetation_m == 0.0
+    assert synth_cli.default_porous_foliage("mixed") == synth_cli.V3_POROUS_FOLIAGE_M > 0
+    for v2 in ("mixed-v2", *MIXED_V2_CYCLE):
+        assert synth_cli.default_porous_foliage(v2) == 0.0
+
+
+def test_cli_porous_foliage_reaches_the_manifest(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["synth", "--out", str(tmp_path), "--sequences", "0", "--frames-per-sequence", "1",
+            "--no-stereo", "--azimuth-steps", "64", "--quiet"]
+    assert main([*args, "--porous-foliage", "-1"]) == 2
+    assert "--porous-foliage" in capsys.readouterr().err
+    assert main(args) == 0  # preset mixed: v3.1
+    cfg, _ = read_manifest(tmp_path / "sequences" / "00")
+    assert cfg.lidar.porous_vegetation_m == 1.0
+    assert main([*args, "--porous-foliage", "0"]) == 2  # a v3.0 run refuses the v3.1 folder
+    assert "porous_vegetation_m" in capsys.readouterr().err
 
 
 def test_world_v2_folders_written_as_mixed_read_and_resume_as_mixed_v2(tmp_path: Path) -> None:
