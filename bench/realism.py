@@ -14,7 +14,9 @@ extent (x in [0, 51.2) m, y in [-21.2, 21.2] m, 0.2 m cells) and scored by the s
 - observed share of the hull at 20-30 m and 30-41 m from the sensor,
 - road width: twice the median distance to the road edge along the skeleton of the truth's
   road cells (class road only) within 30 m,
-- class shares of the ground truth inside the hull.
+- class shares of the ground truth inside the hull,
+- the hull's and the observed cells' share of the whole crop: how wide the scan's view is, and
+  how many cells it hits at all.
 
 The real ground truth covers only what the sequence's scans ever saw, so its shares are taken
 inside the hull, where both kinds of truth are complete enough to compare.
@@ -53,6 +55,8 @@ class FrameStats:
     observed_30_41: float
     road_width_m: float
     classes: np.ndarray  # (20,) share of each train id among the truth's labelled hull cells
+    hull_crop: float = float("nan")  # hull cells / all cells of the crop
+    observed_crop: float = float("nan")  # observed cells / all cells of the crop
 
 
 def _band(hull: np.ndarray, observed: np.ndarray, dist: np.ndarray, lo: float, hi: float) -> float:
@@ -101,6 +105,8 @@ def frame_stats(observed: np.ndarray, mask: np.ndarray, gt: np.ndarray,
         observed_30_41=_band(hull, observed, dist, 30.0, 41.0),
         road_width_m=road_width(gt, dist),
         classes=hist / max(hist.sum(), 1.0),
+        hull_crop=float(hull.mean()),
+        observed_crop=float(observed.mean()),
     )
 
 
@@ -143,11 +149,15 @@ def _mean(xs: list[float]) -> float:
 
 
 def summary_row(name: str, stats: list[FrameStats], per_frame: bool = False) -> str:
-    def pct(key: str) -> str:
+    def pct(key: str, sep: str = " / ") -> str:
         vals = [getattr(s, key) for s in stats]
         if per_frame:
-            return " / ".join(f"{100 * v:.0f}" for v in vals)
+            return sep.join(f"{100 * v:.0f}" for v in vals)
         return f"{100 * _mean(vals):.1f}"
+
+    def pair(a: str, b: str) -> str:
+        # Per frame, a pair column lists each measure's frames: "41, 16, 14 / 19, 13, 8".
+        return f"{pct(a, ', ')} / {pct(b, ', ')}"
 
     widths = [s.road_width_m for s in stats]
     w = (" / ".join(f"{v:.1f}" for v in widths) if per_frame else f"{_mean(widths):.1f}")
@@ -155,8 +165,8 @@ def summary_row(name: str, stats: list[FrameStats], per_frame: bool = False) -> 
     top = np.argsort(-cls)[:4]
     mix = ", ".join(f"{TRAIN_NAMES[i]} {100 * cls[i]:.0f}" for i in top if cls[i] > 0)
     return (f"| {name} | {len(stats)} | {pct('unobserved')} | {pct('obstacle_gt')} | "
-            f"{pct('obstacle_mask')} | {pct('observed_20_30')} / {pct('observed_30_41')} | "
-            f"{w} | {mix} |")  # fmt: skip
+            f"{pct('obstacle_mask')} | {pair('observed_20_30', 'observed_30_41')} | "
+            f"{w} | {mix} | {pair('hull_crop', 'observed_crop')} |")  # fmt: skip
 
 
 def main() -> int:
@@ -168,17 +178,19 @@ def main() -> int:
     ap.add_argument("--every", type=int, default=40, help="a scan every N frames")
     ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="WorldConfig overrides applied to every preset (ranges: a,b)")  # fmt: skip
-    ap.add_argument("--porous", type=float, default=0.0, metavar="M",
+    ap.add_argument("--porous", type=float, default=None, metavar="M",
                     help="lidar: mean depth of returns inside foliage (LidarConfig."
-                    "porous_vegetation_m; default 0, solid crowns as in the data sets)")
+                    "porous_vegetation_m; default: what imagine synth uses for the preset, "
+                    "1.0 for the world-v3 presets, 0 for the v2 ones)")  # fmt: skip
     args = ap.parse_args()
     from bench.world_headroom import parse_overrides
+    from perception.synth.cli import default_porous_foliage
 
     overrides = parse_overrides(args.set)
     print("| source | frames | unobserved % of hull | obstacle % of truth in hull | "
           "obstacle % of truth in mask | observed % of hull 20-30 / 30-41 m | road width m | "
-          "truth classes in hull % |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---|---:|---|")
+          "truth classes in hull % | hull / observed % of the crop |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---|---:|---|---|")
     if args.maps:
         print(summary_row("real (frames 45 / 150 / 285)", real_stats(args.maps), per_frame=True))
     mixed: list[FrameStats] = []
@@ -188,7 +200,8 @@ def main() -> int:
         t0 = time.perf_counter()
         stats = [s for seed in args.seeds
                  for s in synthetic_stats(name, seed, args.frames, args.every, overrides,
-                                          args.porous)]  # fmt: skip
+                                          default_porous_foliage(name) if args.porous is None
+                                          else args.porous)]  # fmt: skip
         mixed += stats
         print(summary_row(f"{name} ({time.perf_counter() - t0:.0f} s)", stats), flush=True)
     if "mixed" in args.presets and mixed:

@@ -39,6 +39,9 @@ __all__ = [
     "BevConfig",
     "Bev",
     "camera_fov_mask",
+    "camera_height",
+    "points_in_view",
+    "BEV_VIEWS",
     "camera_view_cells",
     "points_to_bev",
     "hull_mask",
@@ -48,6 +51,9 @@ __all__ = [
 
 _Z_QUANTUM = 1e-3  # metres; heights are compared at this resolution
 _CLASS_BITS = 5  # train ids 0..19 fit in 5 bits of the packed (height, class) key
+
+
+BEV_VIEWS: tuple[str, ...] = ("bearing", "image")
 
 
 @dataclass(frozen=True)
@@ -64,8 +70,17 @@ class BevConfig:
     """Points farther than this are dropped (the voxelizer's limit)."""
     min_points: int = 1
     """A cell needs at least this many surviving labelled points to be observed."""
+    view: str = "bearing"
+    """Which points the camera-view filter keeps: ``"bearing"`` those whose bearing lies in
+    image_2's horizontal field of view, whatever their height (the method's real SemanticKITTI
+    maps observe the road from ~2 m ahead); ``"image"`` only those that project into the
+    picture, which drops the ground nearer than ~6 m (below the image's bottom edge). The
+    rule before session 10 was ``"image"``. Stereo points lie in the picture by construction,
+    so for them the two agree."""
 
     def __post_init__(self) -> None:
+        if self.view not in BEV_VIEWS:
+            raise ValueError(f"BevConfig.view must be one of {', '.join(BEV_VIEWS)}, got {self.view!r}")
         if not self.z_max > self.z_min:
             raise ValueError(f"BevConfig: z_max ({self.z_max}) must be above z_min ({self.z_min})")
         if not 0 <= self.min_range < self.max_range:
@@ -127,6 +142,36 @@ def camera_fov_mask(
     u = (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]) / safe
     v = (m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]) / safe
     return ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+
+
+@functools.lru_cache(maxsize=16)
+def camera_height(calib: Calib, cam: int = 2) -> float:
+    """Height (m, velodyne z) of camera ``cam``'s centre: P = K [R | t] with R = I for
+    rectified cameras, so C_cam0 = -K^-1 P[:, 3]."""
+    p = calib.P(cam)
+    centre_cam0 = -np.linalg.solve(p[:, :3], p[:, 3])
+    return float(calib.cam0_to_velo(centre_cam0[None, :])[0, 2])
+
+
+def points_in_view(
+    xyz: np.ndarray,
+    calib: Calib,
+    image_size: tuple[int, int],
+    view: str = "bearing",
+    min_depth: float = 0.1,
+    cam: int = 2,
+) -> np.ndarray:
+    """(N,) bool: the velodyne points (N, 3) that camera ``cam`` looks at, by ``view``
+    (``BevConfig.view``): ``"image"`` is ``camera_fov_mask``; ``"bearing"`` tests each point
+    raised to the camera's own height, so only its bearing (and depth > ``min_depth`` m)
+    decides, the same rule as ``camera_view_cells``."""
+    if view == "image":
+        return camera_fov_mask(xyz, calib, image_size, min_depth=min_depth, cam=cam)
+    if view != "bearing":
+        raise ValueError(f"view must be one of {', '.join(BEV_VIEWS)}, got {view!r}")
+    raised = np.array(_xyz(xyz, "xyz"), dtype=np.float64)
+    raised[:, 2] = camera_height(calib, cam)
+    return camera_fov_mask(raised, calib, image_size, min_depth=min_depth, cam=cam)
 
 
 def _top_class(
@@ -206,10 +251,7 @@ def camera_view_cells(
 @functools.lru_cache(maxsize=16)
 def _view_cells(calib: Calib, image_size: tuple[int, int], grid: GridSpec, max_range: float,
                 min_depth: float, cam: int) -> np.ndarray:
-    # Camera centre: P = K [R | t] with R = I for rectified cameras, so C_cam0 = -K^-1 P[:, 3].
-    p = calib.P(cam)
-    centre_cam0 = -np.linalg.solve(p[:, :3], p[:, 3])
-    z_cam = float(calib.cam0_to_velo(centre_cam0[None, :])[0, 2])
+    z_cam = camera_height(calib, cam)
     rows, cols = grid.shape
     r, c = np.mgrid[0:rows, 0:cols]
     x, y = grid.cell_to_xy(r.ravel(), c.ravel())
@@ -266,7 +308,8 @@ def scan_to_bev(
     grid: GridSpec = DEFAULT_GRID,
     config: BevConfig = BevConfig(),
 ) -> Bev:
-    """One labelled scan -> ``Bev``: keep points in image_2's view, bin them, mask the hull.
+    """One labelled scan -> ``Bev``: keep the points image_2 looks at (``config.view``), bin
+    them, mask the hull.
 
     ``points`` (N, 3|4) velodyne frame metres; ``train_labels`` (N,) train ids (already 0 for
     unlabelled and moving points, e.g. from ``raw_to_train(..., drop_moving=True)``);
@@ -276,7 +319,7 @@ def scan_to_bev(
     train = np.asarray(train_labels)
     if train.shape != (len(xyz),):
         raise ValueError(f"train labels have shape {train.shape}, scan has {len(xyz)} points")
-    fov = camera_fov_mask(xyz, calib, image_size)
+    fov = points_in_view(xyz, calib, image_size, config.view)
     classes = points_to_bev(xyz[fov], train[fov], grid, config)
     return Bev(classes=classes, mask=hull_mask(classes), grid=grid)
 
@@ -328,6 +371,6 @@ def voxels_to_bev(
         axis=1,
     )
     if calib is not None and image_size is not None:  # both or neither, checked above
-        fov = camera_fov_mask(centres, calib, image_size)
+        fov = points_in_view(centres, calib, image_size, config.view)
         centres, cls = centres[fov], cls[fov]
     return _top_class(centres, cls, grid, config.z_min, 1)

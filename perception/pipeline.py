@@ -39,9 +39,9 @@ import numpy as np
 from perception.bev import (
     Bev,
     BevConfig,
-    camera_fov_mask,
     camera_view_cells,
     hull_mask,
+    points_in_view,
     points_to_bev,
     scan_to_bev,
 )
@@ -275,7 +275,7 @@ def points_to_bev_map_with_geometry(
     the combined classes (the set of observed cells does not change), widened by ``extent``.
     """
     xyz, train = sem_points.xyz, sem_points.train
-    fov = camera_fov_mask(xyz, calib, image_size)
+    fov = points_in_view(xyz, calib, image_size, config.view)
     xyz, train = xyz[fov], train[fov]
     if geometry.clean:
         xyz, train = clean_points(xyz, train, geometry)

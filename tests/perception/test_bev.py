@@ -11,8 +11,10 @@ from perception.bev import (
     BevConfig,
     GridSpec,
     camera_fov_mask,
+    camera_height,
     camera_view_cells,
     hull_mask,
+    points_in_view,
     points_to_bev,
     scan_to_bev,
     voxels_to_bev,
@@ -140,6 +142,44 @@ def test_scan_to_bev_filters_view_and_masks() -> None:
     assert not (bev.mask & bev.observed).any()
     with pytest.raises(ValueError, match="scan has 5 points"):
         scan_to_bev(pts, train[:4], calib, IMG)
+
+
+def test_points_in_view_bearing_keeps_the_near_ground() -> None:
+    """The default view rule keeps the ground under the image's bottom edge (the real maps
+    observe the road from ~2 m ahead); the image rule drops it."""
+    calib = seq00_calib()
+    assert -0.1 < camera_height(calib) < 0.0  # KITTI: the cameras ride ~6 cm below the lidar
+    pts = np.array(
+        [
+            [4.0, 0.0, -1.73],  # ground 4 m ahead: below the picture, bearing 0
+            [3.0, 1.0, -1.73],  # ground 3 m ahead, 18 deg left
+            [10.0, 0.0, -1.73],  # ground 10 m ahead: in the picture
+            [4.0, 4.0, -1.73],  # 45 deg left: outside the horizontal field of view
+            [-4.0, 0.0, -1.73],  # behind
+            [10.0, 0.0, 5.0],  # above the picture, bearing 0
+        ]
+    )
+    assert points_in_view(pts, calib, IMG, "image").tolist() == camera_fov_mask(
+        pts, calib, IMG
+    ).tolist() == [False, False, True, False, False, False]
+    assert points_in_view(pts, calib, IMG).tolist() == [True, True, True, False, False, True]
+    with pytest.raises(ValueError, match="view must be one of bearing, image"):
+        points_in_view(pts, calib, IMG, "fisheye")
+    with pytest.raises(ValueError, match="BevConfig.view"):
+        BevConfig(view="fisheye")
+    # scan_to_bev follows BevConfig.view: the road 3-4 m ahead is observed by default only.
+    train = np.full(len(pts), ROAD, np.uint8)
+    r, c = DEFAULT_GRID.xy_to_cell(pts[:2, 0], pts[:2, 1])
+    assert (scan_to_bev(pts, train, calib, IMG).classes[r, c] == ROAD).all()
+    old = scan_to_bev(pts, train, calib, IMG, config=BevConfig(view="image"))
+    assert not old.classes[r, c].any() and np.count_nonzero(old.classes) == 1
+    # The voxel truth follows the same rule.
+    vox = np.zeros(VOXEL_SHAPE, np.uint16)
+    vox[20, 128, 1] = 40  # 4 m ahead on the ground
+    view = voxels_to_bev(vox, DEFAULT_GRID, calib=calib, image_size=IMG)
+    image = voxels_to_bev(vox, DEFAULT_GRID, calib=calib, image_size=IMG,
+                          config=BevConfig(view="image"))  # fmt: skip
+    assert np.argwhere(view).tolist() == [[127, 20]] and not image.any()
 
 
 def test_voxels_to_bev_orientation_and_top_rule() -> None:
