@@ -117,6 +117,9 @@ def _contour_world(mask: np.ndarray, frame, off: tuple[int, int], eps_px: float)
     return out
 
 
+_MAX_STRIP_M = 3.0  # thickest single strip of a roadside thicket (m)
+
+
 def _run_segments(a: np.ndarray, b: np.ndarray, ok_fn, step: float = 0.25,
                   min_len: float = 0.8) -> list[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
     """Split segment a-b into the runs where ``ok_fn(points)`` holds."""
@@ -402,9 +405,18 @@ class _BlockFiller:
                         b = np.array([np.interp(end, s, line[:, 0]), np.interp(end, s, line[:, 1])])
                         t = depth * rng.uniform(0.75, 1.25)
                         hgt = _u(rng, cfg.roadside_veg_height_m)
-                        for ra, rb in _run_segments(a, b, self._ok_ground, min_len=0.8):
-                            self.scene.wall(ra, rb, hgt, t, 70, colour * rng.uniform(0.8, 1.2),
-                                            self.h)  # fmt: skip
+                        tint = colour * rng.uniform(0.8, 1.2)
+                        # A deep thicket is laid as parallel strips <= 3 m thick, each on its
+                        # own free ground, so that its far side stops short of a road behind
+                        # it (a bend, a junction) instead of standing on it.
+                        n = max(1, int(np.ceil(t / _MAX_STRIP_M)))
+                        d = b - a
+                        normal = np.array([-d[1], d[0]]) / max(float(np.hypot(*d)), 1e-9)
+                        for k in range(n):
+                            shift = normal * (t * ((k + 0.5) / n - 0.5))
+                            for ra, rb in _run_segments(a + shift, b + shift, self._ok_ground,
+                                                        min_len=0.8):  # fmt: skip
+                                self.scene.wall(ra, rb, hgt, t / n, 70, tint, self.h)
                     else:
                         end = min(pos + rng.uniform(3.0, 8.0), s[-1])
                     pos = end

@@ -286,6 +286,11 @@ def _read_manifest_json(path: Path) -> dict[str, Any]:
     cfg = m.get("config", {})
     if cfg.get("preset") == "mixed" and m.get("preset") in MIXED_V2_CYCLE:
         m["config"] = {**cfg, "preset": "mixed-v2"}
+    # Folders written before world v3.2 do not store the world settings. The v2 presets have
+    # not changed since, so theirs are today's; a v3 folder of that time holds v3.0 or v3.1
+    # worlds and is left without, which no current run matches.
+    if "world" not in m and m.get("preset") in MIXED_V2_CYCLE:
+        m["world"] = _world_json(m["preset"])
     return m
 
 
@@ -306,7 +311,10 @@ def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
             diff = ", ".join(_differences(old, manifest))
             hint = (" (world v3.1 turned porous foliage on in the v3 presets and retuned them: "
                     "a v3 folder written before it resumes only with the code of its time)"
-                    if "config.lidar.porous_vegetation_m" in diff else "")
+                    if "config.lidar.porous_vegetation_m" in diff else
+                    " (world v3.2 lowered and deepened the roadside thickets of the v3 presets: "
+                    "a v3 folder written before it resumes only with the code of its time)"
+                    if diff == "world" or diff.startswith("world.") or ", world" in diff else "")
             raise ValueError(
                 f"{path}: this sequence was generated with other settings ({diff}); "
                 f"use the same options or another --out{hint}"
@@ -353,15 +361,26 @@ def read_manifest(seq_dir: str | Path) -> tuple[SynthConfig, dict[str, Any]]:
     return SynthConfig.from_json(manifest["config"]), manifest
 
 
+def _world_json(preset: str) -> dict[str, Any]:
+    """The preset's ``WorldConfig`` as ``synth.json`` stores it (tuples as lists)."""
+    from perception.synth.world import PRESETS
+
+    return json.loads(json.dumps(PRESETS[preset].to_dict()))
+
+
 def _manifest(seq: int, cfg: SynthConfig) -> dict[str, Any]:
-    """What ``synth.json`` of sequence ``seq`` holds."""
+    """What ``synth.json`` of sequence ``seq`` holds. ``world`` is the preset's
+    ``WorldConfig``: a preset retuned later (world v3.2) no longer resumes a folder of the old
+    worlds under the same name."""
+    preset = preset_for_sequence(seq, cfg.preset)
     return {
         "format_version": FORMAT_VERSION,
         "sequence": seq,
-        "preset": preset_for_sequence(seq, cfg.preset),
+        "preset": preset,
         "speed_mps": sequence_speed(cfg, seq),
         "world_size_m": cfg.world_size_for(),
         "config": cfg.to_json(),
+        "world": _world_json(preset),
     }
 
 
@@ -612,9 +631,9 @@ def _shard_done(seq_dir: Path, seq: int, frames: range, cfg: SynthConfig) -> boo
     if not _done(seq_dir / name for name in ("synth.json", "calib.txt", "poses.txt", "times.txt")):
         return False
     try:
-        if json.loads((seq_dir / "synth.json").read_text(encoding="utf-8")) != _manifest(seq, cfg):
+        if _read_manifest_json(seq_dir / "synth.json") != _manifest(seq, cfg):
             return False  # generate_sequence raises the error naming the difference
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):
         return False
     paths = _Paths(seq_dir)
     every = cfg.voxel.every

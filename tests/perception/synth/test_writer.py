@@ -390,6 +390,30 @@ def test_cli_porous_foliage_reaches_the_manifest(tmp_path: Path,
     assert "porous_vegetation_m" in capsys.readouterr().err
 
 
+def test_manifest_stores_the_world_and_refuses_v3_folders_written_before_v3_2(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """synth.json holds the preset's WorldConfig; a folder without it resumes only for the
+    world-v2 presets, which have not changed since."""
+    from perception.synth.world import PRESETS
+
+    base = ["synth", "--sequences", "0", "--frames-per-sequence", "1", "--no-stereo",
+            "--azimuth-steps", "64", "--quiet"]  # fmt: skip
+    for preset, resumes in (("mixed", False), ("mixed-v2", True)):
+        out = tmp_path / preset
+        args = [*base, "--out", str(out), "--preset", preset]
+        assert main(args) == 0
+        path = out / "sequences" / "00" / "synth.json"
+        m = json.loads(path.read_text(encoding="utf-8"))
+        assert m["world"]["name"] == m["preset"]
+        assert m["world"]["roadside_veg_height_m"] == list(PRESETS[m["preset"]].roadside_veg_height_m)
+        del m["world"]
+        path.write_text(json.dumps(m), encoding="utf-8")
+        capsys.readouterr()
+        assert main(args) == (0 if resumes else 2)
+        err = capsys.readouterr().err
+        assert ("world v3.2" in err) == (not resumes)
+
+
 def test_world_v2_folders_written_as_mixed_read_and_resume_as_mixed_v2(tmp_path: Path) -> None:
     """Folders generated before world v3 stored the v2 mix as preset "mixed": they regenerate
     the same (v2) worlds and resume under --preset mixed-v2, while a v3 "mixed" run refuses them."""
