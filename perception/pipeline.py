@@ -272,7 +272,8 @@ def points_to_bev_map_with_geometry(
     is the usual cell rule; ground and heights use the same labelled points with the same
     outlier cuts except the height ceiling ``config.z_max`` (the robot height takes its place),
     so geometry never sees a moving object the classes dropped. The hull mask is computed on
-    the combined classes (the set of observed cells does not change), widened by ``extent``.
+    the combined classes (geometry adds no observed cell; with
+    ``geometry.ground_only_obstacle="unknown"`` it removes some), widened by ``extent``.
     """
     xyz, train = sem_points.xyz, sem_points.train
     fov = points_in_view(xyz, calib, image_size, config.view)

@@ -308,13 +308,14 @@ def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
     if path.is_file():
         old = _read_manifest_json(path)
         if old != manifest:
-            diff = ", ".join(_differences(old, manifest))
+            keys = _differences(old, manifest)
+            diff = ", ".join(keys)
             hint = (" (world v3.1 turned porous foliage on in the v3 presets and retuned them: "
                     "a v3 folder written before it resumes only with the code of its time)"
-                    if "config.lidar.porous_vegetation_m" in diff else
+                    if "config.lidar.porous_vegetation_m" in keys else
                     " (world v3.2 lowered and deepened the roadside thickets of the v3 presets: "
                     "a v3 folder written before it resumes only with the code of its time)"
-                    if diff == "world" or diff.startswith("world.") or ", world" in diff else "")
+                    if any(k == "world" or k.startswith("world.") for k in keys) else "")
             raise ValueError(
                 f"{path}: this sequence was generated with other settings ({diff}); "
                 f"use the same options or another --out{hint}"
