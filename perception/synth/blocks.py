@@ -371,6 +371,10 @@ class _BlockFiller:
                     self._scatter(sel, 0.3, lambda xy: self._tree_at(xy))
                     self._scatter(sel, self.cfg.field_shrub_density, lambda xy: self._bush(xy))
                     self._edge_belt(sel)
+        if cfg.roadside_fence_prob > 0:
+            # A child stream: the streets, parcels, buildings and thickets stay those of the
+            # same world without fences (street furniture may give way to a fence).
+            self.roadside_fences(rng.spawn(1)[0])
 
     def meadow(self, sel: tuple[np.ndarray, np.ndarray]) -> None:
         """Open grass land: terrain with a few shrubs and a lone tree here and there."""
@@ -419,6 +423,50 @@ class _BlockFiller:
                                 self.scene.wall(ra, rb, hgt, t / n, 70, tint, self.h)
                     else:
                         end = min(pos + rng.uniform(3.0, 8.0), s[-1])
+                    pos = end
+
+    def roadside_fences(self, rng: np.random.Generator) -> None:
+        """Fences and guard rails right behind the kerb along some street sides (real country
+        and village roads are lined by them: in SemanticKITTI sequence 10 a fifth of the
+        non-road cells within 1 m of the road are fence): pieces 3-12 m long with an occasional
+        gap, 0.2-0.5 m behind the kerb, stopping at driveways, paths, junctions and objects."""
+        cfg, net, fr = self.cfg, self.net, self.frame
+        raised = self.layers.raised
+        for e in net.edges:
+            for side, sign in ((0, 1.0), (1, -1.0)):
+                if rng.random() >= cfg.roadside_fence_prob:
+                    continue
+                curb = e.road_hw + (2.3 if e.parking[side] else 0.0)
+                inset = rng.uniform(0.2, 0.5)
+                # Driveways and front paths start at the block's edge: probe there as well.
+                to_block = max(e.verge[side] + e.sidewalk[side] - inset, 0.0) + 0.6
+                line = offset_polyline(resample(e.pts, 0.5), sign * (curb + inset))
+                line = trim_polyline(line, net.clearance(e.a) + 2.0, net.clearance(e.b) + 2.0)
+                if len(line) < 4:
+                    continue
+                height = _u(rng, cfg.roadside_fence_height_m)
+                colour = np.array([0.62, 0.62, 0.64]) * rng.uniform(0.7, 1.2)
+
+                def ok(pts: np.ndarray, sign: float = sign, to_block: float = to_block) -> np.ndarray:
+                    d = pts[-1] - pts[0]
+                    out = sign * np.array([-d[1], d[0]]) / max(float(np.hypot(*d)), 1e-9)
+                    r, c = fr.cell(pts[:, 0], pts[:, 1])
+                    rb, cb = fr.cell(pts[:, 0] + out[0] * to_block, pts[:, 1] + out[1] * to_block)
+                    return (raised[r, c] & (self.scene.placement[r, c] == 0)
+                            & (self.keepout[r, c] == 0) & (self.keepout[rb, cb] == 0)
+                            & ~self.passage_mask[rb, cb])  # fmt: skip
+
+                s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+                pos = 0.0
+                while pos < s[-1] - 1.0:
+                    end = min(pos + rng.uniform(3.0, 12.0), s[-1])
+                    if rng.random() >= cfg.roadside_fence_gap_prob:
+                        a = np.array([np.interp(pos, s, line[:, 0]), np.interp(pos, s, line[:, 1])])
+                        b = np.array([np.interp(end, s, line[:, 0]), np.interp(end, s, line[:, 1])])
+                        for ra, rb in _run_segments(a, b, ok, min_len=1.5):
+                            self.scene.wall(ra, rb, height, 0.1, 51, colour, self.h)
+                    else:
+                        end = min(pos + rng.uniform(2.0, 6.0), s[-1])
                     pos = end
 
     def back_buildings(self, sel, sl, sub: np.ndarray) -> None:

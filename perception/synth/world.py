@@ -141,6 +141,10 @@ class WorldConfig:
     roadside_veg_height_m: tuple[float, float] = (1.5, 4.0)
     roadside_veg_gap_prob: float = 0.12  # per 2-6 m piece of the thicket: a gap
     meadow_prob: float = 0.0  # share of parcels left as open meadow (terrain, a few shrubs)
+    # World v3.4: fences and guard rails right behind the kerb (blocks.roadside_fences).
+    roadside_fence_prob: float = 0.0  # share of street sides lined by one
+    roadside_fence_height_m: tuple[float, float] = (0.7, 1.3)
+    roadside_fence_gap_prob: float = 0.1  # per 3-12 m piece: a 2-6 m gap
     wander_m: float = 0.0  # amplitude of the car's slow drift across its lane (metres)
 
     def street_style(self) -> StreetStyle:
@@ -215,7 +219,10 @@ PRESETS: dict[str, WorldConfig] = {
     # all three, which raises the obstacle share of the truth in the mask from 38 to 44 %
     # (real 50-53 %; docs/DATA.md, *World v3.2*). v3.3 (session 11): thickets 0.9-2.3 m. With
     # the synthetic scans drawn as the real maps are (0.29 m squares), every realism row is
-    # inside the real range or within 5 points of it (docs/DATA.md, *World v3.3*).
+    # inside the real range or within 5 points of it (docs/DATA.md, *World v3.3*). v3.4
+    # (session 12): fences and guard rails right behind the kerb on a third to a half of the
+    # street sides; the real sequence has them along most of its roads (docs/DATA.md,
+    # *World v3.4*).
     # Country roads: a single narrow carriageway through hedgerows, woods and meadows, with
     # scattered houses and farms.
     "rural": WorldConfig(
@@ -229,7 +236,8 @@ PRESETS: dict[str, WorldConfig] = {
         street_tree_prob=0.25, hedge_prob=0.6, front_fence_prob=0.2, side_fence_prob=0.6,
         parked_car_rate=0.3, driveway_car_prob=0.5, bicycle_rate=0.002, person_rate=0.002,
         pole_spacing_m=(35.0, 60.0), sign_prob=0.4, roadside_veg_prob=0.85,
-        roadside_veg_depth_m=(4.0, 10.0), roadside_veg_height_m=(0.9, 2.3), wander_m=0.45,
+        roadside_veg_depth_m=(4.0, 10.0), roadside_veg_height_m=(0.9, 2.3), roadside_fence_prob=0.75,
+        wander_m=0.45,
     ),  # fmt: skip
     # Villages and old suburbs: narrow streets meeting at odd angles, houses near the road
     # behind hedges and front gardens, few sidewalks, cars in driveways.
@@ -242,7 +250,7 @@ PRESETS: dict[str, WorldConfig] = {
         building_prob=0.85, attached_prob=0.15, park_prob=0.05, wood_prob=0.25, meadow_prob=0.05,
         hedge_prob=0.7, street_tree_prob=0.4, parked_car_rate=0.4, driveway_car_prob=0.5,
         roadside_veg_prob=0.85, roadside_veg_depth_m=(4.0, 10.0),
-        roadside_veg_height_m=(0.9, 2.3), wander_m=0.4,
+        roadside_veg_height_m=(0.9, 2.3), roadside_fence_prob=0.7, wander_m=0.4,
     ),  # fmt: skip
     # Small towns: denser, two-lane streets with sidewalks, some parking, a few thickets.
     "town": WorldConfig(
@@ -253,7 +261,8 @@ PRESETS: dict[str, WorldConfig] = {
         parcel_width_m=(10.0, 18.0), setback_m=(0.0, 2.0), building_height_m=(6.0, 15.0),
         building_prob=0.9, attached_prob=0.7, park_prob=0.05, wood_prob=0.05, meadow_prob=0.03,
         hedge_prob=0.8, street_tree_prob=0.5, parked_car_rate=0.8, roadside_veg_prob=0.7,
-        roadside_veg_depth_m=(4.0, 10.0), roadside_veg_height_m=(0.9, 2.3), wander_m=0.35,
+        roadside_veg_depth_m=(4.0, 10.0), roadside_veg_height_m=(0.9, 2.3), roadside_fence_prob=0.6,
+        wander_m=0.35,
     ),  # fmt: skip
 }
 WORLD_V2_PRESETS: tuple[str, ...] = ("suburb", "downtown", "residential")

@@ -291,7 +291,19 @@ def _read_manifest_json(path: Path) -> dict[str, Any]:
     # worlds and is left without, which no current run matches.
     if "world" not in m and m.get("preset") in MIXED_V2_CYCLE:
         m["world"] = _world_json(m["preset"])
+    # Settings added later are read as the values that leave a world as it was then, so an
+    # older folder compares equal exactly when its preset has not changed since.
+    if isinstance(m.get("world"), dict):
+        m["world"] = {**_ADDED_LATER, **m["world"]}
     return m
+
+
+_ADDED_LATER: dict[str, Any] = {
+    # world v3.4: fences at the kerb (off before).
+    "roadside_fence_prob": 0.0,
+    "roadside_fence_height_m": [0.7, 1.3],
+    "roadside_fence_gap_prob": 0.1,
+}
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -314,8 +326,8 @@ def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
                     "a v3 folder written before it resumes only with the code of its time)"
                     if "config.lidar.porous_vegetation_m" in keys else
                     " (world v3.2 lowered and deepened the roadside thickets of the v3 presets, "
-                    "v3.3 lowered them again: a v3 folder written before resumes only with the "
-                    "code of its time)"
+                    "v3.3 lowered them again, v3.4 added fences at the kerb: a v3 folder written "
+                    "before resumes only with the code of its time)"
                     if any(k == "world" or k.startswith("world.") for k in keys) else "")
             raise ValueError(
                 f"{path}: this sequence was generated with other settings ({diff}); "

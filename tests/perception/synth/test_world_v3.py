@@ -130,3 +130,31 @@ def test_a_small_world_still_gets_an_organic_network() -> None:
     for seed in range(6):
         net = generate_network(style, np.random.default_rng(seed), 300.0)
         assert len([e for e in net.edges if not e.stub]) >= 3
+
+
+def test_kerb_fences_line_the_streets_and_keep_the_layout() -> None:
+    """World v3.4: fences right behind the kerb, never on the road or across a driveway, drawn
+    from their own stream, so the streets, parcels and buildings stay those of the same world
+    without them."""
+    import cv2
+
+    cfg = with_overrides(PRESETS["village"], roadside_fence_prob=1.0, margin_m=30.0)
+    fenced = World.generate(cfg, 5, size_m=260.0)
+    plain = World.generate(with_overrides(cfg, roadside_fence_prob=0.0), 5, size_m=260.0)
+
+    def kerb_fence(w: World) -> float:
+        """Share of the non-road cells within 1 m of the road that are fence in the truth."""
+        road = (w.ground == 40).astype(np.uint8)
+        d = cv2.distanceTransform(1 - road, cv2.DIST_L2, 5) * w.frame.res
+        band = (d > 0) & (d <= 1.0)
+        return float((w.truth[band] == 14).mean())
+
+    assert kerb_fence(fenced) > kerb_fence(plain) + 0.1
+    # The new fence cells stand on the verge, the sidewalk or a parcel's street edge, almost
+    # never on the road or on paved ground (driveways, parking, passages reach the street
+    # through gaps).
+    new = (fenced.truth == 14) & (plain.truth != 14)
+    paved = np.isin(fenced.ground, [40, 44, 49])
+    assert new.sum() > 5000 and (new & paved).sum() < 0.01 * new.sum()
+    np.testing.assert_array_equal(fenced.truth == 13, plain.truth == 13)
+    np.testing.assert_array_equal(fenced.ground, plain.ground)

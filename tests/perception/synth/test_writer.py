@@ -434,6 +434,29 @@ def test_a_v3_2_folder_refuses_to_resume_under_v3_3_and_names_the_setting(
     assert "world.roadside_veg_height_m" in err and "v3.3" in err
 
 
+def test_a_v3_3_folder_refuses_under_v3_4_while_a_v2_folder_of_then_resumes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """World v3.4 added fences at the kerb: a stored world written before has no fence keys.
+    Read as "no fences", a v3 folder of that time refuses and the error names the setting; a v2
+    folder (its presets have no fences) resumes."""
+    for preset, resumes in (("rural", False), ("suburb", True)):
+        out = tmp_path / preset
+        args = ["synth", "--sequences", "0", "--frames-per-sequence", "1", "--no-stereo",
+                "--azimuth-steps", "64", "--quiet", "--out", str(out), "--preset", preset]  # fmt: skip
+        assert main(args) == 0
+        path = out / "sequences" / "00" / "synth.json"
+        m = json.loads(path.read_text(encoding="utf-8"))
+        assert m["world"]["roadside_fence_prob"] == (0.0 if resumes else 0.75)
+        for key in ("roadside_fence_prob", "roadside_fence_height_m", "roadside_fence_gap_prob"):
+            del m["world"][key]
+        path.write_text(json.dumps(m), encoding="utf-8")
+        capsys.readouterr()
+        assert main(args) == (0 if resumes else 2)
+        err = capsys.readouterr().err
+        assert ("world.roadside_fence_prob" in err and "v3.4" in err) == (not resumes)
+
+
 def test_world_v2_folders_written_as_mixed_read_and_resume_as_mixed_v2(tmp_path: Path) -> None:
     """Folders generated before world v3 stored the v2 mix as preset "mixed": they regenerate
     the same (v2) worlds and resume under --preset mixed-v2, while a v3 "mixed" run refuses them."""
