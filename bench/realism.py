@@ -20,6 +20,8 @@ extent (x in [0, 51.2) m, y in [-21.2, 21.2] m, 0.2 m cells) and scored by the s
 - road width: twice the median distance to the road edge along the skeleton of the truth's
   road cells (class road only) within 30 m,
 - class shares of the ground truth inside the hull,
+- class shares of the observed cells (what the scan shows the network: the real scans observe
+  terrain on a fifth of their cells, world v3.4's on a twentieth),
 - the hull's and the observed cells' share of the whole crop: how wide the scan's view is, and
   how many cells it hits at all.
 
@@ -61,6 +63,7 @@ class FrameStats:
     observed_30_41: float
     road_width_m: float
     classes: np.ndarray  # (20,) share of each train id among the truth's labelled hull cells
+    observed_classes: np.ndarray | None = None  # (20,) share of each train id among observed cells
     hull_crop: float = float("nan")  # hull cells / all cells of the crop
     observed_crop: float = float("nan")  # observed cells / all cells of the crop
 
@@ -91,9 +94,10 @@ def road_width(gt: np.ndarray, dist: np.ndarray, max_range_m: float = 30.0) -> f
 
 
 def frame_stats(observed: np.ndarray, mask: np.ndarray, gt: np.ndarray,
-                sensor_row: float) -> FrameStats:  # fmt: skip
+                sensor_row: float, scan: np.ndarray | None = None) -> FrameStats:  # fmt: skip
     """Statistics of one BEV: ``observed`` and ``mask`` (rows, cols) bool, ``gt`` (rows, cols)
-    uint8 train ids (0 = no truth); the sensor sits at (``sensor_row``, -0.5) in cells."""
+    uint8 train ids (0 = no truth), ``scan`` (rows, cols) the scan's own train ids (None: no
+    observed class shares); the sensor sits at (``sensor_row``, -0.5) in cells."""
     rows, cols = observed.shape
     r = (np.arange(rows)[:, None] - sensor_row) * RES
     c = (np.arange(cols)[None, :] + 0.5) * RES
@@ -103,6 +107,10 @@ def frame_stats(observed: np.ndarray, mask: np.ndarray, gt: np.ndarray,
     in_mask = mask & (gt > 0)
     obst = OBSTACLE_TRAIN[gt]
     hist = np.bincount(gt[labelled], minlength=20)[:20].astype(np.float64)
+    seen = None
+    if scan is not None:
+        seen = np.bincount(scan[observed & (scan > 0)], minlength=20)[:20].astype(np.float64)
+        seen /= max(seen.sum(), 1.0)
     return FrameStats(
         unobserved=float(mask.sum() / max(hull.sum(), 1)),
         obstacle_gt=float(obst[labelled].mean()) if labelled.any() else float("nan"),
@@ -111,6 +119,7 @@ def frame_stats(observed: np.ndarray, mask: np.ndarray, gt: np.ndarray,
         observed_30_41=_band(hull, observed, dist, 30.0, 41.0),
         road_width_m=road_width(gt, dist),
         classes=hist / max(hist.sum(), 1.0),
+        observed_classes=seen,
         hull_crop=float(hull.mean()),
         observed_crop=float(observed.mean()),
     )
@@ -124,7 +133,7 @@ def real_stats(maps: Path) -> list[FrameStats]:
         s = load_scene(maps, f)
         obs = s["input"] > 0
         rows = obs.shape[0]
-        out.append(frame_stats(obs, s["mask"] & ~obs, s["gt"], (rows - 1) / 2))
+        out.append(frame_stats(obs, s["mask"] & ~obs, s["gt"], (rows - 1) / 2, s["input"]))
     return out
 
 
@@ -148,7 +157,7 @@ def synthetic_stats(preset: str, seed: int, frames: int, every: int,
     drawn = BevConfig(point_footprint_m=footprint_m)
     for _, bev, gt in camera_scans(world, poses, frames_at, seed, lidar, drawn):
         out.append(frame_stats(bev.observed[crop], bev.mask[crop], gt[crop],
-                               g.rows / 2 - 0.5 - r0))  # fmt: skip
+                               g.rows / 2 - 0.5 - r0, bev.classes[crop]))  # fmt: skip
     return out
 
 
@@ -173,9 +182,15 @@ def summary_row(name: str, stats: list[FrameStats], per_frame: bool = False) -> 
     cls = np.nanmean(np.stack([s.classes for s in stats]), axis=0)
     top = np.argsort(-cls)[:4]
     mix = ", ".join(f"{TRAIN_NAMES[i]} {100 * cls[i]:.0f}" for i in top if cls[i] > 0)
+    seen = [s.observed_classes for s in stats if s.observed_classes is not None]
+    shown = ""
+    if seen:
+        obs = np.mean(np.stack(seen), axis=0)
+        shown = ", ".join(f"{TRAIN_NAMES[i]} {100 * obs[i]:.0f}" for i in np.argsort(-obs)[:4]
+                          if obs[i] > 0)  # fmt: skip
     return (f"| {name} | {len(stats)} | {pct('unobserved')} | {pct('obstacle_gt')} | "
             f"{pct('obstacle_mask')} | {pair('observed_20_30', 'observed_30_41')} | "
-            f"{w} | {mix} | {pair('hull_crop', 'observed_crop')} |")  # fmt: skip
+            f"{w} | {mix} | {shown} | {pair('hull_crop', 'observed_crop')} |")  # fmt: skip
 
 
 def main() -> int:
@@ -201,8 +216,8 @@ def main() -> int:
     overrides = parse_overrides(args.set)
     print("| source | frames | unobserved % of hull | obstacle % of truth in hull | "
           "obstacle % of truth in mask | observed % of hull 20-30 / 30-41 m | road width m | "
-          "truth classes in hull % | hull / observed % of the crop |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---|---:|---|---|")
+          "truth classes in hull % | observed classes % | hull / observed % of the crop |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---|---:|---|---|---|")
     if args.maps:
         print(summary_row("real (frames 45 / 150 / 285)", real_stats(args.maps), per_frame=True))
     mixed: list[FrameStats] = []

@@ -451,10 +451,10 @@ class _BlockFiller:
                     d = pts[-1] - pts[0]
                     out = sign * np.array([-d[1], d[0]]) / max(float(np.hypot(*d)), 1e-9)
                     r, c = fr.cell(pts[:, 0], pts[:, 1])
-                    rb, cb = fr.cell(pts[:, 0] + out[0] * to_block, pts[:, 1] + out[1] * to_block)
+                    rr, cc = fr.cell(pts[:, 0] + out[0] * to_block, pts[:, 1] + out[1] * to_block)
                     return (raised[r, c] & (self.scene.placement[r, c] == 0)
-                            & (self.keepout[r, c] == 0) & (self.keepout[rb, cb] == 0)
-                            & ~self.passage_mask[rb, cb])  # fmt: skip
+                            & (self.keepout[r, c] == 0) & (self.keepout[rr, cc] == 0)
+                            & ~self.passage_mask[rr, cc])  # fmt: skip
 
                 s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
                 pos = 0.0
