@@ -21,7 +21,7 @@ extent (x in [0, 51.2) m, y in [-21.2, 21.2] m, 0.2 m cells) and scored by the s
   road cells (class road only) within 30 m,
 - class shares of the ground truth inside the hull,
 - class shares of the observed cells (what the scan shows the network: the real scans observe
-  terrain on a fifth of their cells, world v3.4's on a twentieth),
+  terrain on 23 % of their cells, world v3.4's scans on 6 %),
 - the hull's and the observed cells' share of the whole crop: how wide the scan's view is, and
   how many cells it hits at all.
 
