@@ -11,6 +11,7 @@ field, gardens or (downtown) more buildings around courtyards.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -139,6 +140,24 @@ def _run_segments(a: np.ndarray, b: np.ndarray, ok_fn, step: float = 0.25,
                 runs.append((pts[start], pts[end]))
             start = None
     return runs
+
+
+def _pieces(line: np.ndarray, rng: np.random.Generator, piece_m: tuple[float, float],
+            gap_prob: float, gap_m: tuple[float, float]) -> Iterator[tuple[np.ndarray, np.ndarray]]:  # fmt: skip
+    """Walk polyline ``line`` (N, 2) metres in pieces of ``piece_m`` (range) metres, each
+    dropped with probability ``gap_prob`` and then followed by a gap of ``gap_m`` metres;
+    yields the kept pieces' end points (a, b). Draws from ``rng`` between yields, so the
+    caller's own draws for a piece come in the same order as if written inline."""
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
+    pos = 0.0
+    while pos < s[-1] - 1.0:
+        end = min(pos + rng.uniform(*piece_m), s[-1])
+        if rng.random() >= gap_prob:
+            yield (np.array([np.interp(pos, s, line[:, 0]), np.interp(pos, s, line[:, 1])]),
+                   np.array([np.interp(end, s, line[:, 0]), np.interp(end, s, line[:, 1])]))  # fmt: skip
+        else:
+            end = min(pos + rng.uniform(*gap_m), s[-1])
+        pos = end
 
 
 class _BlockFiller:
@@ -399,31 +418,21 @@ class _BlockFiller:
                 line = trim_polyline(line, net.clearance(e.a) + 3.0, net.clearance(e.b) + 3.0)
                 if len(line) < 4:
                     continue
-                s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
-                pos = 0.0
-                while pos < s[-1] - 1.0:
-                    piece = rng.uniform(2.0, 6.0)
-                    end = min(pos + piece, s[-1])
-                    if rng.random() >= cfg.roadside_veg_gap_prob:
-                        a = np.array([np.interp(pos, s, line[:, 0]), np.interp(pos, s, line[:, 1])])
-                        b = np.array([np.interp(end, s, line[:, 0]), np.interp(end, s, line[:, 1])])
-                        t = depth * rng.uniform(0.75, 1.25)
-                        hgt = _u(rng, cfg.roadside_veg_height_m)
-                        tint = colour * rng.uniform(0.8, 1.2)
-                        # A deep thicket is laid as parallel strips <= 3 m thick, each on its
-                        # own free ground, so that its far side stops short of a road behind
-                        # it (a bend, a junction) instead of standing on it.
-                        n = max(1, int(np.ceil(t / _MAX_STRIP_M)))
-                        d = b - a
-                        normal = np.array([-d[1], d[0]]) / max(float(np.hypot(*d)), 1e-9)
-                        for k in range(n):
-                            shift = normal * (t * ((k + 0.5) / n - 0.5))
-                            for ra, rb in _run_segments(a + shift, b + shift, self._ok_ground,
-                                                        min_len=0.8):  # fmt: skip
-                                self.scene.wall(ra, rb, hgt, t / n, 70, tint, self.h)
-                    else:
-                        end = min(pos + rng.uniform(3.0, 8.0), s[-1])
-                    pos = end
+                for a, b in _pieces(line, rng, (2.0, 6.0), cfg.roadside_veg_gap_prob, (3.0, 8.0)):
+                    t = depth * rng.uniform(0.75, 1.25)
+                    hgt = _u(rng, cfg.roadside_veg_height_m)
+                    tint = colour * rng.uniform(0.8, 1.2)
+                    # A deep thicket is laid as parallel strips <= 3 m thick, each on its
+                    # own free ground, so that its far side stops short of a road behind
+                    # it (a bend, a junction) instead of standing on it.
+                    n = max(1, int(np.ceil(t / _MAX_STRIP_M)))
+                    d = b - a
+                    normal = np.array([-d[1], d[0]]) / max(float(np.hypot(*d)), 1e-9)
+                    for k in range(n):
+                        shift = normal * (t * ((k + 0.5) / n - 0.5))
+                        for ra, rb in _run_segments(a + shift, b + shift, self._ok_ground,
+                                                    min_len=0.8):  # fmt: skip
+                            self.scene.wall(ra, rb, hgt, t / n, 70, tint, self.h)
 
     def roadside_fences(self, rng: np.random.Generator) -> None:
         """Fences and guard rails right behind the kerb along some street sides (real country
@@ -456,18 +465,9 @@ class _BlockFiller:
                             & (self.keepout[r, c] == 0) & (self.keepout[rr, cc] == 0)
                             & ~self.passage_mask[rr, cc])  # fmt: skip
 
-                s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(line, axis=0).T))])
-                pos = 0.0
-                while pos < s[-1] - 1.0:
-                    end = min(pos + rng.uniform(3.0, 12.0), s[-1])
-                    if rng.random() >= cfg.roadside_fence_gap_prob:
-                        a = np.array([np.interp(pos, s, line[:, 0]), np.interp(pos, s, line[:, 1])])
-                        b = np.array([np.interp(end, s, line[:, 0]), np.interp(end, s, line[:, 1])])
-                        for ra, rb in _run_segments(a, b, ok, min_len=1.5):
-                            self.scene.wall(ra, rb, height, 0.1, 51, colour, self.h)
-                    else:
-                        end = min(pos + rng.uniform(2.0, 6.0), s[-1])
-                    pos = end
+                for a, b in _pieces(line, rng, (3.0, 12.0), cfg.roadside_fence_gap_prob, (2.0, 6.0)):
+                    for ra, rb in _run_segments(a, b, ok, min_len=1.5):
+                        self.scene.wall(ra, rb, height, 0.1, 51, colour, self.h)
 
     def back_buildings(self, sel, sl, sub: np.ndarray) -> None:
         """Deep land downtown: large buildings around paved courtyards."""

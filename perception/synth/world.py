@@ -141,7 +141,8 @@ class WorldConfig:
     roadside_veg_height_m: tuple[float, float] = (1.5, 4.0)
     roadside_veg_gap_prob: float = 0.12  # per 2-6 m piece of the thicket: a gap
     meadow_prob: float = 0.0  # share of parcels left as open meadow (terrain, a few shrubs)
-    # World v3.4: fences and guard rails right behind the kerb (blocks.roadside_fences).
+    # World v3.4: fences and guard rails right behind the kerb (blocks.roadside_fences). A field
+    # added later must default to "off": synth.json files written before it read its default.
     roadside_fence_prob: float = 0.0  # share of street sides lined by one
     roadside_fence_height_m: tuple[float, float] = (0.7, 1.3)
     roadside_fence_gap_prob: float = 0.1  # per 3-12 m piece: a 2-6 m gap

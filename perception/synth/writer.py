@@ -291,19 +291,12 @@ def _read_manifest_json(path: Path) -> dict[str, Any]:
     # worlds and is left without, which no current run matches.
     if "world" not in m and m.get("preset") in MIXED_V2_CYCLE:
         m["world"] = _world_json(m["preset"])
-    # Settings added later are read as the values that leave a world as it was then, so an
-    # older folder compares equal exactly when its preset has not changed since.
+    # A setting added to WorldConfig later (world v3.4's kerb fences) is missing from older
+    # files; it is read as its default, which leaves a world as it was before the setting
+    # existed, so an older folder compares equal exactly when its preset has not changed since.
     if isinstance(m.get("world"), dict):
-        m["world"] = {**_ADDED_LATER, **m["world"]}
+        m["world"] = {**_world_defaults_json(), **m["world"]}
     return m
-
-
-_ADDED_LATER: dict[str, Any] = {
-    # world v3.4: fences at the kerb (off before).
-    "roadside_fence_prob": 0.0,
-    "roadside_fence_height_m": [0.7, 1.3],
-    "roadside_fence_gap_prob": 0.1,
-}
 
 
 def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -373,6 +366,13 @@ def read_manifest(seq_dir: str | Path) -> tuple[SynthConfig, dict[str, Any]]:
         raise FileNotFoundError(f"{path}: no such file (not a synthetic sequence?)")
     manifest = _read_manifest_json(path)
     return SynthConfig.from_json(manifest["config"]), manifest
+
+
+def _world_defaults_json() -> dict[str, Any]:
+    """``WorldConfig``'s defaults as ``synth.json`` stores a world (tuples as lists)."""
+    from perception.synth.world import WorldConfig
+
+    return json.loads(json.dumps(WorldConfig().to_dict()))
 
 
 def _world_json(preset: str) -> dict[str, Any]:
